@@ -1,0 +1,47 @@
+"""Inverse dynamics model of HDFlow: a_t = MLP(z_t, z_{t+1}) (paper eq. L_IDM).
+
+Trained jointly with the world model (its MSE loss back-propagates into the latents, which is what
+makes the latent space action-informative, see the paper's L_IDM ablation) and used at inference to
+turn the low-level planner's dense latent segment into executable actions.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_hdflow.encoders import mlp
+
+
+class InverseDynamics(nn.Module):
+    """MLP on the concatenated pair of consecutive latents [z_t, z_{t+1}] -> predicted action a_t.
+
+    Args:
+        latent_dim: width of a latent z (the world model's `latent_dim`).
+        action_dim: action width.
+        hidden_dim, num_layers: MLP hidden width and number of hidden layers.
+    """
+
+    def __init__(self, latent_dim: int, action_dim: int, hidden_dim: int = 512, num_layers: int = 2):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.action_dim = action_dim
+        self.net = mlp(2 * latent_dim, hidden_dim, action_dim, num_layers)
+
+    def forward(self, z_t: Tensor, z_next: Tensor) -> Tensor:
+        """z_t, z_next: (..., latent_dim) -> action (..., action_dim)."""
+        return self.net(torch.cat([z_t, z_next], dim=-1))
+
+    def loss(self, latents: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
+        """Mean squared error of a_t over transitions (z_t, z_{t+1}) of sequences.
+
+        latents (B, T, D), actions (B, T, A) with actions[:, t] the action taken from step t to t+1,
+        valid (B, T) bool: a transition counts only when both of its steps are valid. Returns 0 when
+        no transition is valid.
+        """
+        pred = self(latents[:, :-1], latents[:, 1:])
+        sq_err = (pred - actions[:, :-1]).pow(2).mean(dim=-1)  # (B, T-1)
+        if valid is None:
+            return sq_err.mean()
+        pair_valid = valid[:, :-1] & valid[:, 1:]
+        return torch.where(pair_valid, sq_err, 0.0).sum() / pair_valid.sum().clamp(min=1)
