@@ -1,0 +1,271 @@
+"""High-level planner: conditional generator of K latent subgoals given c = (z_start, z_goal).
+
+generator="diffusion" (HDFlow): DDPM with a DiT (eps prediction), classifier-free guidance, and the
+two-step manifold-aware EBM guidance of the paper at inference:
+  Step 1 (guided sampling): z_temp ~ N(mu_theta(z_l) - w_ebm * Sigma_l * grad_z E(z_l | c), Sigma_l).
+    The sign follows the stated intent (paper-notes item 3): p(success | z) ~ exp(-E), so the mean
+    moves towards LOWER energy; the printed "+" would climb the energy. The gradient is taken at
+    the noisy z_l, as printed.
+  Step 2 (manifold projection): z_{l-1} = P(z_temp), see ManifoldProjector, on the steps
+    l in [L/3, 2L/3] of the L inference steps (the middle third; the interval is symmetric, so
+    counting l up or down gives the same steps).
+generator="flow" (the paper's hf ablation): rectified flow over the subgoal sequence with the
+same CFG on the velocity; EBM guidance and projection are not defined for it and raise.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_hdflow.diffusion import DDPMSchedule, ddpm_reverse_loop, q_sample, tweedie_at_level, tweedie_estimate
+from lerobot_hdflow.networks import SequenceDenoiser, masked_mse
+from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
+
+GENERATORS = ("diffusion", "flow")
+FLOW_TIME_SCALE = 1000.0  # flow time u in [0, 1] is embedded like a diffusion timestep in [0, 1000]
+
+
+def projection_step_flags(num_inference_steps: int, window: tuple[float, float]) -> list[bool]:
+    """flags[j] is True when the step from inference index j (paper l = j + 1) projects."""
+    lo, hi = window
+    return [lo * num_inference_steps <= j + 1 <= hi * num_inference_steps for j in range(num_inference_steps)]
+
+
+class HighLevelPlanner(nn.Module):
+    """Conditional subgoal generator (see module docstring for the paper readings).
+
+    Args (paper defaults): latent_dim D; max_subgoals K (slots, a mask marks unused ones);
+        generator "diffusion" | "flow"; DiT size; DDPM schedule (1000 linear-beta train steps,
+        100 respaced inference steps); cfg_dropout (context dropped in training), cfg_scale w;
+        ebm_scale w_ebm; projection_window (fractions of the inference steps that project);
+        projection_denoiser: "guided_sample" (literal: Tweedie of z_temp at level l-1, one extra
+        conditional network call per projected step) or "reverse_step" (reuse this step's CFG
+        noise prediction at z_l: free, an approximation); projection_loss_source: "tweedie" (cheap
+        one-step Tweedie estimate of the noised training sample, default; paper-notes item 5) or
+        "sample" (differentiable full sampling chain without guidance: expensive);
+        flow_ode_method / flow_ode_steps for generator="flow".
+    """
+
+    def __init__(
+        self,
+        latent_dim: int,
+        max_subgoals: int,
+        generator: str = "diffusion",
+        num_layers: int = 4,
+        num_heads: int = 8,
+        hidden_dim: int = 512,
+        mlp_ratio: float = 4.0,
+        dropout: float = 0.0,
+        num_train_steps: int = 1000,
+        num_inference_steps: int = 100,
+        beta_start: float = 1e-4,
+        beta_end: float = 2e-2,
+        cfg_dropout: float = 0.1,
+        cfg_scale: float = 2.0,
+        ebm_scale: float = 0.1,
+        projection_window: tuple[float, float] = (1 / 3, 2 / 3),
+        projection_denoiser: str = "guided_sample",
+        projection_loss_source: str = "tweedie",
+        flow_ode_method: str = "dopri5",
+        flow_ode_steps: int = 20,
+    ):
+        super().__init__()
+        if generator not in GENERATORS:
+            raise ValueError(f"Unknown high-level generator {generator!r}; choose one of {GENERATORS}.")
+        if not 0.0 <= cfg_dropout < 1.0:
+            raise ValueError(f"cfg_dropout must be in [0, 1), got {cfg_dropout}.")
+        if projection_denoiser not in ("guided_sample", "reverse_step"):
+            raise ValueError(f"projection_denoiser must be 'guided_sample' or 'reverse_step', got {projection_denoiser!r}.")
+        if projection_loss_source not in ("tweedie", "sample"):
+            raise ValueError(f"projection_loss_source must be 'tweedie' or 'sample', got {projection_loss_source!r}.")
+        if flow_ode_method not in ODE_METHODS:
+            raise ValueError(f"Unknown ODE method {flow_ode_method!r}; choose one of {ODE_METHODS}.")
+        if not 0.0 <= projection_window[0] <= projection_window[1] <= 1.0:
+            raise ValueError(f"projection_window must satisfy 0 <= lo <= hi <= 1, got {projection_window}.")
+        self.latent_dim = latent_dim
+        self.max_subgoals = max_subgoals
+        self.generator = generator
+        self.cfg_dropout = cfg_dropout
+        self.cfg_scale = cfg_scale
+        self.ebm_scale = ebm_scale
+        self.projection_denoiser = projection_denoiser
+        self.projection_loss_source = projection_loss_source
+        self.flow_ode_method = flow_ode_method
+        self.flow_ode_steps = flow_ode_steps
+        self.denoiser = SequenceDenoiser(
+            latent_dim, max_subgoals, 2, hidden_dim, num_layers, num_heads, mlp_ratio, dropout
+        )
+        self.schedule = DDPMSchedule(num_train_steps, beta_start, beta_end, num_inference_steps)
+        self.projection_flags = projection_step_flags(num_inference_steps, projection_window)
+
+    # ------------------------------------------------------------------ training
+    def _check_inputs(self, z_start: Tensor, z_goal: Tensor, subgoal_mask: Tensor | None) -> None:
+        b = z_start.shape[0]
+        if tuple(z_start.shape) != (b, self.latent_dim) or tuple(z_goal.shape) != (b, self.latent_dim):
+            raise ValueError(
+                f"z_start and z_goal must be (B, {self.latent_dim}), got {tuple(z_start.shape)} and {tuple(z_goal.shape)}."
+            )
+        if subgoal_mask is not None and tuple(subgoal_mask.shape) != (b, self.max_subgoals):
+            raise ValueError(f"subgoal_mask must be (B, {self.max_subgoals}), got {tuple(subgoal_mask.shape)}.")
+
+    def loss(
+        self,
+        subgoals: Tensor,
+        subgoal_mask: Tensor | None,
+        z_start: Tensor,
+        z_goal: Tensor,
+        projector=None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """L_HL (noise MSE for diffusion, velocity MSE for flow) over valid subgoals, with the context
+        dropped for a ``cfg_dropout`` share of the batch.
+
+        Returns ``(loss, extras)``; extras["denoised_estimate"] is the differentiable one-step
+        estimate of the clean subgoals (Tweedie for diffusion, x_u + (1 - u) v for flow), and with a
+        ``projector`` extras["projection_loss"] is L_projection (weight it with lambda_proj): the
+        projection residual of that estimate, weighted per sample by abar_t for diffusion (a choice:
+        high-noise Tweedie estimates are mostly amplified noise), or of a full differentiable sample
+        with projection_loss_source="sample" (unweighted)."""
+        if tuple(subgoals.shape[1:]) != (self.max_subgoals, self.latent_dim):
+            raise ValueError(f"subgoals must be (B, {self.max_subgoals}, {self.latent_dim}), got {tuple(subgoals.shape)}.")
+        self._check_inputs(z_start, z_goal, subgoal_mask)
+        b, device = subgoals.shape[0], subgoals.device
+        if subgoal_mask is not None:
+            subgoals = subgoals * subgoal_mask.to(subgoals.dtype)[..., None]
+        context = torch.stack([z_start, z_goal], dim=1)
+        drop = torch.rand(b, device=device, generator=generator) < self.cfg_dropout
+        noise = torch.randn(subgoals.shape, device=device, dtype=subgoals.dtype, generator=generator)
+        if self.generator == "diffusion":
+            t = self.schedule.sample_timesteps(b, device, generator)
+            x_t = q_sample(self.schedule, subgoals, t, noise)
+            eps = self.denoiser(x_t, t.float(), context, subgoal_mask, drop)
+            loss = masked_mse(eps, noise, subgoal_mask)
+            estimate = tweedie_estimate(self.schedule, x_t, t, eps)
+            # The Tweedie estimate amplifies eps errors by sqrt((1 - abar) / abar) (about 150 at
+            # t = T); weighting its projection residual by abar_t keeps each term O(1).
+            weights = self.schedule.alphas_cumprod[t]
+        else:
+            u = torch.rand(b, device=device, generator=generator)
+            x_u, target = rectified_flow_interpolation(noise, subgoals, u)
+            v = self.denoiser(x_u, u * FLOW_TIME_SCALE, context, subgoal_mask, drop)
+            loss = masked_mse(v, target, subgoal_mask)
+            estimate = x_u + (1.0 - u.to(v.dtype))[:, None, None] * v
+            weights = None  # x_u + (1 - u) v amplifies velocity errors by at most 1
+        if subgoal_mask is not None:
+            estimate = estimate * subgoal_mask.to(estimate.dtype)[..., None]
+        extras = {"denoised_estimate": estimate}
+        if projector is not None:
+            if self.projection_loss_source == "sample":
+                estimate = self._sample(z_start, z_goal, subgoal_mask, None, 0.0, None, generator, self.cfg_scale)
+                weights = None
+            extras["projection_loss"] = projector.projection_loss(estimate, subgoal_mask, weights)
+        return loss, extras
+
+    # ------------------------------------------------------------------ sampling
+    def _guided_prediction(self, x: Tensor, timestep: Tensor, context2: Tensor, drop2: Tensor, mask2, cfg_scale: float) -> Tensor:
+        """CFG prediction from ONE batched forward over [conditional ; unconditional]."""
+        out = self.denoiser(torch.cat([x, x]), timestep, context2, mask2, drop2)
+        cond, uncond = out.chunk(2)
+        if cfg_scale == 1.0:
+            return cond
+        return torch.lerp(uncond, cond, cfg_scale)  # uncond + w (cond - uncond)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        z_start: Tensor,
+        z_goal: Tensor,
+        subgoal_mask: Tensor | None = None,
+        energy_model=None,
+        ebm_scale: float | None = None,
+        projector=None,
+        generator: torch.Generator | None = None,
+        cfg_scale: float | None = None,
+    ) -> Tensor:
+        """Sample subgoals (B, K, D) for context (z_start, z_goal) (B, D); padded slots are zero.
+
+        ``energy_model(subgoals, mask, z_start, z_goal) -> (B,)`` enables EBM guidance (scale
+        ``ebm_scale``, default the constructor's), ``projector`` (a ManifoldProjector) enables
+        manifold projection; both only for generator="diffusion". Runs under no_grad (not
+        inference_mode, so outputs stay usable in later autograd code); only the energy gradient
+        is computed with grad enabled.
+        """
+        self._check_inputs(z_start, z_goal, subgoal_mask)
+        if self.generator == "flow" and (energy_model is not None or projector is not None):
+            raise ValueError(
+                "EBM guidance and manifold projection are defined for the diffusion high-level planner "
+                "only (Step 1 shifts the DDPM reverse mean by its covariance); use generator='diffusion' "
+                "or sample the flow planner without energy_model/projector."
+            )
+        if projector is not None:
+            projector.validate_coverage(subgoal_mask)
+        ebm_scale = self.ebm_scale if ebm_scale is None else ebm_scale
+        cfg_scale = self.cfg_scale if cfg_scale is None else cfg_scale
+        return self._sample(z_start, z_goal, subgoal_mask, energy_model, ebm_scale, projector, generator, cfg_scale)
+
+    def _sample(self, z_start, z_goal, subgoal_mask, energy_model, ebm_scale, projector, generator, cfg_scale) -> Tensor:
+        b = z_start.shape[0]
+        shape = (b, self.max_subgoals, self.latent_dim)
+        context = torch.stack([z_start, z_goal], dim=1)
+        context2 = torch.cat([context, context])
+        drop2 = torch.arange(2 * b, device=z_start.device) >= b
+        mask2 = None if subgoal_mask is None else torch.cat([subgoal_mask, subgoal_mask])
+        maskf = None if subgoal_mask is None else subgoal_mask.to(z_start.dtype)[..., None]
+        x = torch.randn(shape, device=z_start.device, dtype=z_start.dtype, generator=generator)
+        if maskf is not None:
+            x = x * maskf
+
+        if self.generator == "flow":
+            def velocity(x_u: Tensor, u: float) -> Tensor:
+                ts = torch.full((2 * b,), u * FLOW_TIME_SCALE, device=x_u.device)
+                v = self._guided_prediction(x_u, ts, context2, drop2, mask2, cfg_scale)
+                return v if maskf is None else v * maskf
+
+            return integrate(velocity, x, self.flow_ode_method, self.flow_ode_steps)
+
+        sched = self.schedule
+        cache: dict[str, Tensor] = {}
+
+        def predict_noise(x_l: Tensor, j: int) -> Tensor:
+            eps = self._guided_prediction(
+                x_l, sched.inference_timesteps[j].expand(2 * b), context2, drop2, mask2, cfg_scale
+            )
+            cache["eps"] = eps
+            return eps
+
+        def energy_mean_shift(x_l: Tensor, j: int) -> Tensor:
+            variance = sched.reverse_steps[j].variance
+            with torch.enable_grad():
+                x_req = x_l.detach().requires_grad_(True)
+                energy = energy_model(x_req, subgoal_mask, z_start, z_goal).sum()
+                (grad,) = torch.autograd.grad(energy, x_req)
+            shift = (-ebm_scale * variance) * grad  # towards lower energy
+            return shift if maskf is None else shift * maskf
+
+        def project(x_prev: Tensor, x_l: Tensor, j: int) -> Tensor:
+            if maskf is not None:
+                x_prev = x_prev * maskf
+            if projector is None or not self.projection_flags[j] or j == 0:
+                return x_prev
+            step = sched.reverse_steps[j]
+            if self.projection_denoiser == "guided_sample":
+                t_prev = sched.inference_timesteps[j - 1].expand(b)
+                eps_prev = self.denoiser(x_prev, t_prev, context, subgoal_mask)
+                x0_hat = tweedie_at_level(x_prev, eps_prev, step.alpha_cumprod_prev)
+            else:
+                x0_hat = tweedie_at_level(x_l, cache["eps"], step.alpha_cumprod)
+            return projector.project(x_prev, x0_hat, step.alpha_cumprod_prev, subgoal_mask, generator)
+
+        return ddpm_reverse_loop(
+            sched,
+            predict_noise,
+            x,
+            mean_shift=energy_mean_shift if energy_model is not None and ebm_scale != 0.0 else None,
+            post_step=project if (projector is not None or maskf is not None) else None,
+            generator=generator,
+        )
+
+    def extra_repr(self) -> str:
+        return f"generator={self.generator}, max_subgoals={self.max_subgoals}, latent_dim={self.latent_dim}"
+
