@@ -19,12 +19,16 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 
-def sinusoidal_embedding(values: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
-    """Sinusoidal features of ``values`` (any shape) -> (*values.shape, dim)."""
+def sinusoidal_frequencies(dim: int, max_period: float = 10000.0) -> Tensor:
     half = dim // 2
-    freqs = torch.exp(
-        -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=values.device) / half
-    )
+    return torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+
+
+def sinusoidal_embedding(values: Tensor, dim: int, max_period: float = 10000.0, freqs: Tensor | None = None) -> Tensor:
+    """Sinusoidal features of ``values`` (any shape) -> (*values.shape, dim); pass precomputed
+    ``freqs`` (sinusoidal_frequencies) to skip rebuilding them on every call."""
+    if freqs is None:
+        freqs = sinusoidal_frequencies(dim, max_period).to(values.device)
     args = values.float()[..., None] * freqs
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     if dim % 2:
@@ -118,6 +122,7 @@ class ContextTransformer(nn.Module):
         # Learned "no context" for classifier-free guidance, substituted for the raw context vectors.
         self.null_context = nn.Parameter(torch.zeros(num_context_tokens, token_dim))
         if use_time:
+            self.register_buffer("time_freqs", sinusoidal_frequencies(hidden_dim), persistent=False)
             self.time_mlp = nn.Sequential(
                 nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
             )
@@ -155,7 +160,7 @@ class ContextTransformer(nn.Module):
         if self.use_time:
             if timestep is None:
                 raise ValueError("This transformer is time-conditioned: pass timestep.")
-            cond = cond + self.time_mlp(sinusoidal_embedding(timestep, self.hidden_dim))
+            cond = cond + self.time_mlp(sinusoidal_embedding(timestep, self.hidden_dim, freqs=self.time_freqs))
         tokens = torch.cat(
             [self.context_in(context) + self.context_type, self.token_in(x) + self.positions[:s]], dim=1
         )
