@@ -1,1 +1,9 @@
+"""HDFlow (Hierarchical Diffusion-Flow planning) as a LeRobot policy plugin.
 
+Importing this package registers ``--policy.type=hdflow``; LeRobot finds `HDFlowPolicy` in
+``modeling_hdflow`` and `make_hdflow_pre_post_processors` in ``processor_hdflow`` by naming convention.
+"""
+
+from .configuration_hdflow import HDFlowConfig
+
+__all__ = ["HDFlowConfig"]

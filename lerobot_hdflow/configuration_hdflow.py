@@ -1,0 +1,391 @@
+"""Configuration of the HDFlow policy (Hierarchical Diffusion-Flow planning, ICML 2026).
+
+Every default is the paper's value (Appendix "Implementation Details"); every loss weight and size is
+a field, so the paper's ablations are command-line flags (``--policy.variant=hd``,
+``--policy.use_ebm_guidance=false``, ...).
+"""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+VALID_VARIANTS = ("hdflow", "hd", "hf", "fd")
+VALID_TRAINING_STAGES = ("both", "world_model", "planner")
+VALID_ODE_SOLVERS = ("dopri5", "euler", "midpoint", "rk4")
+VALID_VISION_BACKBONES = ("dinov2", "cnn")
+VALID_LOW_LEVEL_SOURCES = ("gaussian", "held_start")
+VALID_PROJECTION_LOSSES = ("tweedie", "sample")
+VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
+VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
+
+# Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
+# each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
+PAPER_SUBGOAL_INTERVALS = {"one_leg": 35, "lamp": 55, "round_table": 75, "cabinet": 75}
+
+
+@PreTrainedConfig.register_subclass("hdflow")
+@dataclass
+class HDFlowConfig(PreTrainedConfig):
+    """Configuration of `HDFlowPolicy`.
+
+    Inputs: any of ``observation.state``, ``observation.environment_state`` and
+    ``observation.images.<camera>`` (RGB, or 1-channel depth images whose key ends in ``depth``);
+    output ``action``. Keys starting with ``goal_key_prefix`` (default ``observation.goal.``) are goal
+    observations, not inputs of the world model: ``observation.goal.state`` is the goal's
+    ``observation.state`` and so on. The dataset needs a per-frame success flag (``success_key``, a bool
+    feature constant over each episode).
+
+    Training (Algorithm 1). ``training_stage="both"`` trains the world model for the first
+    ``world_model_steps`` optimiser steps of ``lerobot-train``, then freezes it, builds the static latent
+    dataset and trains the planners and the energy model for the remaining steps.
+    ``"world_model"`` / ``"planner"`` train one stage only (the latter on a stage-1 checkpoint given with
+    ``--policy.path``).
+
+    Variants (the paper's ablations): ``hdflow`` (diffusion subgoals, rectified-flow segments), ``hd``
+    (diffusion at both levels), ``hf`` (flow at both levels), ``fd`` (flat diffusion over the whole
+    dense K*H-step latent trajectory conditioned on (z_0, z_G), no hierarchy). Energy guidance and
+    manifold projection act on the DDPM high level, so they default to on for hdflow/hd and off for
+    hf/fd (asking for them with hf/fd is an error).
+
+    Planner data (paper-notes items 2 and 6; see latent_dataset.py): subgoals every ``subgoal_interval``
+    (H) steps, ``num_subgoals`` (K) slots; an episode (or the rest of it after a random start offset)
+    with fewer subgoals fills the remaining slots with its last latent, so a plan always has K slots.
+    The low-level planner's source distribution is ``low_level_source``: "gaussian" (standard rectified
+    flow) or "held_start" (the literal reading: the segment held at its start latent, plus
+    ``held_start_noise``).
+
+    Inference (Algorithm 2, paper-notes item 8): the high-level planner is re-run from the current
+    filtered latent every ``replan_interval`` steps (default H), and earlier when the filtered latent is
+    within ``subgoal_reached_distance`` of the first subgoal or farther than ``plan_drift_distance``
+    from the planned latent (RMS distances per latent dimension; ``None`` switches a trigger off, which
+    is the paper's plain Algorithm 2). ``idm_current_latent`` says which latent is z_t in
+    a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent, z_{t+1} the planned
+    next latent) or "planned" (open loop along the planned segment).
+    """
+
+    # ----- Inputs / outputs -----
+    n_obs_steps: int = 1
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,  # images stay in [0, 1]; the encoders normalise them
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    success_key: str = "episode_success"
+    goal_key_prefix: str = "observation.goal."
+    variant: str = "hdflow"
+    training_stage: str = "both"
+    world_model_steps: int = 50_000
+
+    # ----- Stage 1: world model (RSSM, DreamerV3 layout; paper-notes item 1; see world_model.py) -----
+    use_rssm: bool = True
+    # False follows the paper's action-free recurrence h_{t+1} = f(h_t, z_t); True is Dreamer's f(h_t, z_t, a_t).
+    action_conditioned: bool = False
+    stoch_num_vars: int = 32
+    stoch_num_classes: int = 32
+    deter_dim: int = 1024
+    wm_hidden_dim: int = 512
+    embed_dim: int = 256  # per observation feature; e_t concatenates them
+    unimix: float = 0.01
+    vision_backbone: str = "dinov2"
+    # Local directory or Hub repo id, loaded from the local Hub cache only (never downloaded at run time).
+    dinov2_path: str = "facebook/dinov2-small"
+    finetune_vision_backbone: bool = False
+    dinov2_image_size: int = 224
+    cnn_channels: int = 32
+    cnn_image_size: int = 64
+    decoder_image_size: int = 64
+    recon_reduction: str = "sum"
+    kl_free_nats: float = 1.0
+    kl_dyn_scale: float = 0.5
+    kl_rep_scale: float = 0.1
+    goal_warmup_steps: int = 4
+    sequence_length: int = 32
+    # A far-future observation index: LeRobot clamps it to the episode's last frame, which is the goal.
+    goal_offset: int = 100_000
+    contrastive_projection_dim: int = 128
+    contrastive_temperature: float = 0.1
+    idm_hidden_dim: int = 512
+    idm_num_layers: int = 2
+    lambda_wm: float = 1.0
+    lambda_idm: float = 0.1
+    contrastive_weight: float = 0.1  # lambda_contrastive
+
+    # ----- Stage 2: planners -----
+    num_subgoals: int = 20
+    subgoal_interval: int = PAPER_SUBGOAL_INTERVALS["one_leg"]
+    planner_num_layers: int = 4
+    planner_num_heads: int = 8
+    planner_hidden_dim: int = 512
+    num_train_timesteps: int = 1000
+    num_inference_steps: int = 100
+    beta_start: float = 1e-4
+    beta_end: float = 2e-2
+    cfg_dropout: float = 0.1
+    cfg_scale: float = 2.0
+    ebm_num_layers: int = 4
+    ebm_num_heads: int = 8
+    ebm_hidden_dim: int = 512
+    # None = on where the variant has a DDPM high level (hdflow, hd), off otherwise (hf, fd): Step 1 shifts
+    # the DDPM reverse mean by its covariance, and the projection acts on DDPM steps.
+    use_ebm_guidance: bool | None = None
+    ebm_guidance_scale: float = 0.1
+    use_manifold_projection: bool | None = None
+    manifold_k: int = 10
+    manifold_variance: float = 0.99
+    projection_window: tuple[float, float] = (1 / 3, 2 / 3)
+    manifold_bank_size: int = 512
+    projection_loss: str = "tweedie"
+    # "guided_sample": Tweedie estimate of the guided sample at level l-1 (literal, one extra network call per
+    # projected step); "reverse_step": reuse the step's own noise prediction (free, an approximation).
+    projection_denoiser: str = "guided_sample"
+    ode_solver: str = "dopri5"
+    ode_steps: int = 20
+    ode_rtol: float = 1e-3
+    ode_atol: float = 1e-4
+    ode_max_evals: int = 1000  # dopri5 raises beyond this many evaluations (no silent truncation)
+    low_level_source: str = "gaussian"
+    held_start_noise: float = 0.05
+    lambda_hl: float = 1.0
+    lambda_ll: float = 1.0
+    lambda_ebm: float = 0.1
+    lambda_proj: float = 0.05
+
+    # ----- Inference (MPC) -----
+    replan_interval: int | None = None  # None: every subgoal_interval steps (Algorithm 2)
+    subgoal_reached_distance: float | None = None
+    plan_drift_distance: float | None = None
+    idm_current_latent: str = "filtered"
+
+    # ----- Optimiser (paper: AdamW-style, lr 1e-4, batch 64 via --batch_size=64) -----
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 100.0
+
+    # Filled in by training (stored in config.json so that inference needs only --policy.path):
+    # the task strings whose goal latents the checkpoint holds, in the order of its goal buffer.
+    goal_tasks: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        super().__post_init__()
+        choices = {
+            "variant": (self.variant, VALID_VARIANTS),
+            "training_stage": (self.training_stage, VALID_TRAINING_STAGES),
+            "ode_solver": (self.ode_solver, VALID_ODE_SOLVERS),
+            "vision_backbone": (self.vision_backbone, VALID_VISION_BACKBONES),
+            "low_level_source": (self.low_level_source, VALID_LOW_LEVEL_SOURCES),
+            "projection_loss": (self.projection_loss, VALID_PROJECTION_LOSSES),
+            "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
+            "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
+        }
+        for name, (value, valid) in choices.items():
+            if value not in valid:
+                raise ValueError(f"`{name}` must be one of {valid}, got {value!r} (--policy.{name}=...).")
+        positive_ints = (
+            "stoch_num_vars", "stoch_num_classes", "deter_dim", "wm_hidden_dim", "embed_dim", "cnn_channels",
+            "dinov2_image_size", "cnn_image_size", "decoder_image_size", "goal_warmup_steps", "sequence_length", "goal_offset", "contrastive_projection_dim", "idm_hidden_dim", "idm_num_layers",
+            "num_subgoals", "subgoal_interval", "planner_num_layers", "planner_num_heads", "planner_hidden_dim",
+            "num_train_timesteps", "num_inference_steps", "ebm_num_layers", "ebm_num_heads", "ebm_hidden_dim",
+            "manifold_k", "manifold_bank_size", "ode_steps", "ode_max_evals",
+        )  # fmt: skip
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+        non_negative = (
+            "world_model_steps", "kl_free_nats", "kl_dyn_scale", "kl_rep_scale", "lambda_wm", "lambda_idm", "contrastive_weight", "cfg_dropout",
+            "cfg_scale", "ebm_guidance_scale", "held_start_noise", "lambda_hl", "lambda_ll", "lambda_ebm",
+            "lambda_proj",
+        )  # fmt: skip
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ValueError(f"`{name}` must be >= 0, got {getattr(self, name)!r}.")
+        if self.sequence_length < 2:
+            raise ValueError(
+                f"`sequence_length` must be >= 2 (inverse dynamics needs consecutive frames), "
+                f"got {self.sequence_length}."
+            )
+        if self.goal_offset < self.sequence_length:
+            raise ValueError(
+                f"`goal_offset` ({self.goal_offset}) must be at least `sequence_length` "
+                f"({self.sequence_length}): it indexes a far-future frame that LeRobot clamps to the "
+                "episode's last frame."
+            )
+        if not 0 <= self.cfg_dropout < 1:
+            raise ValueError(f"`cfg_dropout` must be in [0, 1), got {self.cfg_dropout}.")
+        if not 0 < self.manifold_variance <= 1:
+            raise ValueError(f"`manifold_variance` must be in (0, 1], got {self.manifold_variance}.")
+        if not 0 <= self.unimix < 1:
+            raise ValueError(f"`unimix` must be in [0, 1), got {self.unimix}.")
+        if self.recon_reduction not in ("sum", "mean"):
+            raise ValueError(f"`recon_reduction` must be 'sum' or 'mean', got {self.recon_reduction!r}.")
+        if not 0 < self.contrastive_temperature:
+            raise ValueError(f"`contrastive_temperature` must be > 0, got {self.contrastive_temperature}.")
+        lo, hi = self.projection_window
+        if not 0 <= lo <= hi <= 1:
+            raise ValueError(
+                f"`projection_window` must be (start, end) fractions with 0 <= start <= end <= 1, "
+                f"got {self.projection_window}."
+            )
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise ValueError(
+                f"`num_inference_steps` ({self.num_inference_steps}) cannot exceed `num_train_timesteps` "
+                f"({self.num_train_timesteps})."
+            )
+        if self.manifold_k < 2 and self.use_manifold_projection:
+            raise ValueError("`manifold_k` must be >= 2 for a local PCA (or set use_manifold_projection=false).")
+        if self.beta_start <= 0 or self.beta_end >= 1 or self.beta_start >= self.beta_end:
+            raise ValueError(
+                f"Linear betas need 0 < beta_start < beta_end < 1, got ({self.beta_start}, {self.beta_end})."
+            )
+        if self.replan_interval is not None and not 0 < self.replan_interval <= self.subgoal_interval:
+            raise ValueError(
+                f"`replan_interval` must be in [1, subgoal_interval={self.subgoal_interval}] (a planned segment "
+                f"is subgoal_interval steps long) or None, got {self.replan_interval}."
+            )
+        ddpm_high_level = self.variant in ("hdflow", "hd")
+        for name in ("use_ebm_guidance", "use_manifold_projection"):
+            if getattr(self, name) is None:
+                setattr(self, name, ddpm_high_level)
+            elif getattr(self, name) and not ddpm_high_level:
+                raise ValueError(
+                    f"`{name}` needs a diffusion high-level planner (variant hdflow or hd); variant "
+                    f"{self.variant!r} has none. Drop --policy.{name} or set it to false."
+                )
+        if self.low_level_source == "held_start" and self.low_level_generator != "flow":
+            raise ValueError(
+                "`low_level_source='held_start'` is a rectified-flow source; variant "
+                f"{self.variant!r} has a diffusion low level. Use low_level_source='gaussian'."
+            )
+        for name in ("subgoal_reached_distance", "plan_drift_distance"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise ValueError(f"`{name}` must be > 0 or None (off), got {value}.")
+        if self.planner_hidden_dim % self.planner_num_heads or self.ebm_hidden_dim % self.ebm_num_heads:
+            raise ValueError("Transformer hidden sizes must be divisible by their number of heads.")
+        if not self.goal_key_prefix.startswith("observation.") or not self.goal_key_prefix.endswith("."):
+            raise ValueError(
+                f"`goal_key_prefix` must look like 'observation.<name>.', got {self.goal_key_prefix!r}."
+            )
+
+    # ----- Derived sizes -----
+    @property
+    def stoch_dim(self) -> int:
+        return self.stoch_num_vars * self.stoch_num_classes
+
+    @property
+    def needs_failed_episodes(self) -> bool:
+        """The energy model and the contrastive loss both learn from failed episodes."""
+        return self.use_ebm_guidance or self.contrastive_weight > 0
+
+    @property
+    def high_level_generator(self) -> str:
+        return "flow" if self.variant == "hf" else "diffusion"
+
+    @property
+    def has_high_level(self) -> bool:
+        return self.variant != "fd"
+
+    @property
+    def low_level_generator(self) -> str:
+        """Generator of the dense latent trajectory: an H-step segment, or the whole K*H plan for `fd`."""
+        return {"hdflow": "flow", "hd": "diffusion", "hf": "flow", "fd": "diffusion"}[self.variant]
+
+    @property
+    def plan_length(self) -> int:
+        """Tokens of the top-level plan: K subgoals, or the dense K*H trajectory of the flat `fd` planner."""
+        if self.variant == "fd":
+            return self.num_subgoals * self.subgoal_interval
+        return self.num_subgoals
+
+    @property
+    def plan_stride(self) -> int:
+        """Environment steps between consecutive high-level plan tokens."""
+        return 1 if self.variant == "fd" else self.subgoal_interval
+
+    @property
+    def effective_replan_interval(self) -> int:
+        return self.replan_interval if self.replan_interval is not None else self.subgoal_interval
+
+    @property
+    def world_model_input_features(self) -> dict:
+        return {k: ft for k, ft in (self.input_features or {}).items() if not k.startswith(self.goal_key_prefix)}
+
+    @property
+    def goal_features(self) -> dict:
+        """Goal observation keys mapped to the world-model key they stand for."""
+        return {
+            k: "observation." + k.removeprefix(self.goal_key_prefix)
+            for k in (self.input_features or {})
+            if k.startswith(self.goal_key_prefix)
+        }
+
+    # ----- LeRobot contract -----
+    @property
+    def observation_delta_indices(self) -> list:
+        # A window of `sequence_length` frames for the RSSM, plus one far-future index that LeRobot clamps
+        # to the episode's final frame: the goal observation of stage 1's contrastive loss.
+        return list(range(self.sequence_length)) + [self.goal_offset]
+
+    @property
+    def action_delta_indices(self) -> list:
+        return list(range(self.sequence_length))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        # The paper trains both stages at a constant learning rate of 1e-4.
+        return None
+
+    def validate_features(self) -> None:
+        features = self.world_model_input_features
+        if not features:
+            raise ValueError(
+                "HDFlow needs at least one observation input (observation.state, "
+                "observation.environment_state or observation.images.<camera>); none was given."
+            )
+        for key, ft in features.items():
+            if ft.type is FeatureType.VISUAL:
+                if not key.startswith(OBS_IMAGES + ".") or len(ft.shape) != 3 or ft.shape[0] not in (1, 3):
+                    raise ValueError(
+                        f"Image feature `{key}` must be named observation.images.<camera> with shape "
+                        f"(C, H, W), C = 3 (RGB) or 1 (depth); got shape {tuple(ft.shape)}."
+                    )
+            elif ft.type in (FeatureType.STATE, FeatureType.ENV):
+                if len(ft.shape) != 1:
+                    raise ValueError(f"State feature `{key}` must be a vector, got shape {tuple(ft.shape)}.")
+            else:
+                raise ValueError(f"Unsupported input feature `{key}` of type {ft.type}.")
+        if OBS_STATE not in features and OBS_ENV_STATE not in features and not self.image_features:
+            raise ValueError("HDFlow needs observation.state, observation.environment_state or an image.")
+        action = (self.output_features or {}).get(ACTION)
+        if action is None or len(action.shape) != 1:
+            shape = None if action is None else tuple(action.shape)
+            raise ValueError(f"HDFlow needs a vector `action` output feature, got {shape}.")
+        for goal_key, target in self.goal_features.items():
+            if target not in features:
+                raise ValueError(
+                    f"Goal feature `{goal_key}` stands for `{target}`, which is not an input feature."
+                )
+            if tuple(self.input_features[goal_key].shape) != tuple(features[target].shape):
+                raise ValueError(
+                    f"Goal feature `{goal_key}` has shape {tuple(self.input_features[goal_key].shape)} but "
+                    f"`{target}` has {tuple(features[target].shape)}."
+                )

@@ -1,0 +1,289 @@
+"""The static latent dataset of HDFlow's stage 2 (Algorithm 1, "batch from static dataset").
+
+After stage 1 the world model is frozen; every episode of the training dataset is normalised exactly as
+the policy's preprocessor does it (a `NormalizerProcessorStep` with the same statistics and
+normalisation mapping) and filtered through the RSSM once, giving one latent [h_t, z_t] per frame. The
+planners then train on batches drawn from these latents:
+
+- **High-level plans** (successful episodes): from a random start t0 (so that replanning from any state
+  of an episode is in distribution), the plan tokens are the latents at t0 + k * stride, k = 1..P
+  (stride H and P = K subgoals; stride 1 and P = K * H for the flat `fd` variant). The paper's
+  K = floor(T / H) varies per episode; slots past the episode's end repeat its last latent
+  (paper-notes item 2, "repeat the final latent"), so every plan has P slots, which is what the planner
+  generates at inference, and every bank sequence covers every query of the manifold projection.
+  The context is c = (z_t0, z_G).
+- **Low-level segments** (successful episodes, paper Sec. "Construction of training pairs"): the dense
+  H latents after a random start s, with context (z_s, z_{s+H}).
+- **Energy pairs**: plans of successful episodes (positives) and of failed episodes (negatives).
+- **Manifold bank**: plans of successful episodes at random starts (fixed seed), for the projection.
+- **Goals**: z_G of an episode is `world_model.encode_goal` of its goal observation: the
+  ``observation.goal.*`` keys of its first frame when the dataset has them, else its final frame. The
+  per-task goal latent (used at inference when the environment gives no goal observation) is the
+  medoid of the successful episodes' goal latents of that task. A failed episode's final frame is not a
+  goal, so without goal keys its goal (and, to keep the energy model from telling the pairs apart by
+  their goals, the energy model's goal for every episode) is its task's goal latent.
+
+Episodes shorter than H + 1 frames give no subgoal and are skipped (the count is logged).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
+from lerobot.utils.constants import ACTION
+
+logger = logging.getLogger(__name__)
+
+# Frames read per dataset access: one video decode call per camera for this many frames.
+READ_WINDOW = 64
+
+
+def make_observation_normalizer(config, dataset_stats) -> PolicyProcessorPipeline:
+    """The preprocessor's normalisation (same features, statistics and mapping) as a standalone pipeline."""
+    step = NormalizerProcessorStep(
+        features={**config.input_features, **config.output_features},
+        norm_map=config.normalization_mapping,
+        stats=dataset_stats,
+    )
+    return PolicyProcessorPipeline(steps=[step], name="hdflow_latent_normalizer")
+
+
+def check_success_flags(dataset_meta, success_key: str) -> None:
+    if success_key not in dataset_meta.features:
+        raise ValueError(
+            f"The dataset has no success flag '{success_key}' (its features: {sorted(dataset_meta.features)}). "
+            "HDFlow learns from successful and failed episodes: record a per-frame bool feature that is "
+            "constant over each episode, or name yours with --policy.success_key=<feature>."
+        )
+
+
+def episode_success_table(dataset_meta, success_key: str) -> Tensor:
+    """Success flag of every episode (E,) bool, from the first frame of each (the flag is per episode).
+
+    LeRobot's processor pipelines pass only observations, actions and a fixed set of metadata keys
+    through, so stage-1 batches carry `episode_index` but not the success feature; the policy looks the
+    flag up here.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    check_success_flags(dataset_meta, success_key)
+    columns = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root).hf_dataset.select_columns(
+        [success_key, "episode_index"]
+    ).with_format("torch")[:]
+    flags = torch.as_tensor(columns[success_key]).reshape(len(columns["episode_index"]), -1)[:, 0].bool()
+    table = torch.zeros(dataset_meta.total_episodes, dtype=torch.bool)
+    # Frames are stored in episode order; writing in reverse leaves each episode's first frame.
+    table[columns["episode_index"].flip(0)] = flags.flip(0)
+    return table
+
+
+def _read_episode(dataset, ep_from: int, ep_to: int, keys: list[str]) -> dict[str, Tensor]:
+    """All frames [ep_from, ep_to) of `keys` as (T, ...) tensors, READ_WINDOW frames per access."""
+    chunks: dict[str, list[Tensor]] = {k: [] for k in keys}
+    for start in range(ep_from, ep_to, READ_WINDOW):
+        item = dataset[start]
+        length = min(READ_WINDOW, ep_to - start)
+        for k in keys:
+            chunks[k].append(item[k][:length])
+    return {k: torch.cat(v) for k, v in chunks.items()}
+
+
+def medoid(points: Tensor) -> Tensor:
+    """The point with the smallest summed Euclidean distance to the others."""
+    return points[torch.cdist(points, points).sum(dim=1).argmin()]
+
+
+@dataclass
+class LatentDataset:
+    """Latents of all kept episodes, concatenated, with per-episode metadata (all on one device).
+
+    latents (N, D); starts, lengths, task_index (E,) long; success (E,) bool; goals (E, D) the episode's
+    z_G; energy_goals (E, D) the goal the energy model is conditioned on; task_goals (num_tasks, D) with
+    task_has_goal (num_tasks,) bool.
+    """
+
+    latents: Tensor
+    starts: Tensor
+    lengths: Tensor
+    success: Tensor
+    task_index: Tensor
+    goals: Tensor
+    energy_goals: Tensor
+    task_goals: Tensor
+    task_has_goal: Tensor
+    plan_length: int
+    plan_stride: int
+    segment_length: int
+
+    @property
+    def num_successful(self) -> int:
+        return int(self.success.sum())
+
+    @property
+    def num_failed(self) -> int:
+        return int((~self.success).sum())
+
+    def _episodes(self, successful: bool, batch_size: int, generator: torch.Generator | None) -> Tensor:
+        """Episodes drawn with probability proportional to their number of start states."""
+        pool = torch.nonzero(self.success == successful).squeeze(1)
+        weights = (self.lengths[pool] - self.segment_length).float()
+        pick = torch.multinomial(weights.cpu(), batch_size, replacement=True, generator=generator)
+        return pool[pick.to(pool.device)]
+
+    def _starts(self, episodes: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Uniform start t0 in [0, T - 1 - H] of each episode (at least one full segment after it)."""
+        num_starts = (self.lengths[episodes] - self.segment_length).cpu()
+        u = torch.rand(len(episodes), generator=generator)
+        return (u * num_starts).long().clamp(max=num_starts - 1).to(episodes.device)
+
+    def plans(self, episodes: Tensor, t0: Tensor) -> tuple[Tensor, Tensor]:
+        """(plan (B, P, D), z_start (B, D)) of `episodes` from start t0, padded with the last latent."""
+        offsets = torch.arange(1, self.plan_length + 1, device=t0.device) * self.plan_stride
+        times = torch.minimum(t0[:, None] + offsets, self.lengths[episodes][:, None] - 1)
+        base = self.starts[episodes]
+        return self.latents[base[:, None] + times], self.latents[base + t0]
+
+    def sample_plans(self, batch_size: int, successful: bool = True, generator: torch.Generator | None = None
+                     ) -> dict[str, Tensor]:
+        episodes = self._episodes(successful, batch_size, generator)
+        t0 = self._starts(episodes, generator)
+        plan, z_start = self.plans(episodes, t0)
+        return {"plan": plan, "z_start": z_start, "z_goal": self.goals[episodes],
+                "energy_goal": self.energy_goals[episodes]}
+
+    def sample_segments(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        episodes = self._episodes(True, batch_size, generator)
+        s = self.starts[episodes] + self._starts(episodes, generator)
+        steps = torch.arange(1, self.segment_length + 1, device=s.device)
+        segment = self.latents[s[:, None] + steps]
+        return {"segment": segment, "z_start": self.latents[s], "z_end": segment[:, -1]}
+
+    def manifold_bank(self, size: int, seed: int = 0) -> Tensor:
+        """`size` successful plans (at most one per start state) from seeded random starts."""
+        generator = torch.Generator().manual_seed(seed)
+        pool = torch.nonzero(self.success).squeeze(1)
+        num_starts = self.lengths[pool] - self.segment_length
+        episodes = torch.repeat_interleave(pool, num_starts)
+        t0 = torch.cat([torch.arange(int(n), device=pool.device) for n in num_starts])
+        pick = torch.randperm(len(episodes), generator=generator)[:size].to(episodes.device)
+        return self.plans(episodes[pick], t0[pick])[0]
+
+
+@torch.no_grad()
+def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, device) -> LatentDataset:
+    """Filter every episode of the dataset through the frozen `world_model` (see the module docstring)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    check_success_flags(dataset_meta, config.success_key)
+    obs_keys = list(config.world_model_input_features)
+    goal_keys = config.goal_features  # goal key -> world-model key
+    window = [i / dataset_meta.fps for i in range(READ_WINDOW)]
+    read_keys = obs_keys + list(goal_keys) + [ACTION]
+    dataset = LeRobotDataset(
+        dataset_meta.repo_id,
+        root=dataset_meta.root,
+        delta_timestamps={k: window for k in read_keys},
+    )
+    normalizer = make_observation_normalizer(config, dataset_stats)
+    segment_length = config.subgoal_interval
+    was_training = world_model.training
+    world_model.eval()
+
+    episodes = dataset_meta.episodes
+    flags = dataset.hf_dataset.select_columns([config.success_key, "task_index"]).with_format("torch")
+    latents, starts, lengths, success, tasks, goals = [], [], [], [], [], []
+    num_frames, skipped = 0, 0
+    for ep in range(dataset_meta.total_episodes):
+        ep_from, ep_to = int(episodes[ep]["dataset_from_index"]), int(episodes[ep]["dataset_to_index"])
+        length = ep_to - ep_from
+        if length < segment_length + 1:
+            skipped += 1
+            continue
+        first = flags[ep_from]
+        frames = _read_episode(dataset, ep_from, ep_to, read_keys)
+        frames = normalizer({k: frames[k] for k in read_keys})
+        for key in read_keys:
+            if not torch.isfinite(frames[key]).all():
+                raise ValueError(f"Feature '{key}' of episode {ep} contains NaN or infinite values.")
+        obs = {k: frames[k][None].to(device) for k in obs_keys}
+        states = world_model.observe(obs, frames[ACTION][None].to(device))
+        latents.append(world_model.latent(states)[0])
+        if goal_keys:
+            goal_obs = {target: frames[key][:1].to(device) for key, target in goal_keys.items()}
+        else:
+            goal_obs = {k: v[0, -1:] for k, v in obs.items()}
+        goals.append(world_model.encode_goal(goal_obs)[0])
+        starts.append(num_frames)
+        lengths.append(length)
+        success.append(bool(torch.as_tensor(first[config.success_key]).reshape(-1)[0]))
+        tasks.append(int(first["task_index"]))
+        num_frames += length
+    world_model.train(was_training)
+
+    if skipped:
+        logger.warning(
+            f"Skipped {skipped} of {dataset_meta.total_episodes} episodes shorter than subgoal_interval + 1 = "
+            f"{segment_length + 1} frames (they give no subgoal)."
+        )
+    if not latents:
+        raise ValueError(
+            f"No episode is long enough for subgoal_interval={segment_length}: every one of the "
+            f"{dataset_meta.total_episodes} episodes has fewer than {segment_length + 1} frames. Lower "
+            "--policy.subgoal_interval."
+        )
+    success_t = torch.tensor(success, device=device)
+    if not success_t.any():
+        raise ValueError("The dataset has no successful episode (long enough to plan over); HDFlow's planners "
+                         f"learn from successful episodes (success flag '{config.success_key}').")
+    if config.needs_failed_episodes and success_t.all():
+        raise ValueError(
+            "The dataset has no failed episode, but the energy model and the contrastive loss learn from "
+            "failed episodes. Record failures, or switch both off with --policy.use_ebm_guidance=false "
+            "--policy.contrastive_weight=0."
+        )
+    task_t = torch.tensor(tasks, device=device)
+    goals_t = torch.stack(goals)
+    num_tasks = max(int(dataset_meta.total_tasks), int(task_t.max()) + 1)
+    task_goals = torch.zeros(num_tasks, goals_t.shape[1], device=device)
+    task_has_goal = torch.zeros(num_tasks, dtype=torch.bool, device=device)
+    for task in range(num_tasks):
+        successful = (task_t == task) & success_t
+        if successful.any():
+            task_goals[task] = medoid(goals_t[successful])
+            task_has_goal[task] = True
+    if not goal_keys:
+        # A failed episode's final frame is not a goal: use its task's goal latent instead.
+        goals_t = torch.where(success_t[:, None], goals_t, task_goals[task_t])
+    energy_goals = goals_t if goal_keys else task_goals[task_t]
+    keep = task_has_goal[task_t]
+    if not keep.all():
+        logger.warning(f"Dropped {int((~keep).sum())} failed episodes of tasks without any successful episode "
+                       "(their goal latent is unknown).")
+    data = LatentDataset(
+        latents=torch.cat(latents), starts=torch.tensor(starts, device=device),
+        lengths=torch.tensor(lengths, device=device), success=success_t, task_index=task_t, goals=goals_t,
+        energy_goals=energy_goals, task_goals=task_goals, task_has_goal=task_has_goal,
+        plan_length=config.plan_length, plan_stride=config.plan_stride, segment_length=segment_length,
+    )
+    if not keep.all():
+        data = _select_episodes(data, keep)
+    logger.info(
+        f"Static latent dataset: {len(data.lengths)} episodes ({data.num_successful} successful, "
+        f"{data.num_failed} failed), {data.latents.shape[0]} latents of size {data.latents.shape[1]}."
+    )
+    return data
+
+
+def _select_episodes(data: LatentDataset, keep: Tensor) -> LatentDataset:
+    """The dataset restricted to the episodes where `keep` is True (latents are left in place)."""
+    return LatentDataset(
+        latents=data.latents, starts=data.starts[keep], lengths=data.lengths[keep], success=data.success[keep],
+        task_index=data.task_index[keep], goals=data.goals[keep], energy_goals=data.energy_goals[keep],
+        task_goals=data.task_goals, task_has_goal=data.task_has_goal, plan_length=data.plan_length,
+        plan_stride=data.plan_stride, segment_length=data.segment_length,
+    )

@@ -1,0 +1,426 @@
+"""HDFlow policy: orchestrates the world model, the planners and MPC inference (paper Algorithms 1 and 2).
+
+The components are plain torch modules built from the config: `WorldModel` (RSSM, decoder, contrastive
+head, inverse dynamics), `HighLevelPlanner` (subgoals), `LowLevelPlanner` (dense segments, or the whole
+trajectory for the flat `fd` variant), `EnergyModel` and `ManifoldProjector`. This class only wires them.
+
+Training (Algorithm 1). `forward` trains the world model on LeRobot's windowed batches in stage 1 and the
+planners on batches drawn from the static latent dataset (latent_dataset.py) in stage 2. The stage follows
+`config.training_stage` and the persistent optimiser-step counter `training_step` (advanced by `update`,
+which lerobot-train calls after each optimiser step), so `--resume=true` continues in the right stage; the
+static dataset is (re)built from `dataset_meta` at the first stage-2 forward after a switch or a resume.
+
+Inference (Algorithm 2; paper-notes item 8). `select_action` filters the RSSM with each observation,
+replans when needed (see `HDFlowConfig`), and returns a_t = IDM(z_t, z_{t+1}) along the planned segment.
+The goal latent comes from the observation's goal keys (``observation.goal.*``) when present, else from the
+per-task goal latents stored in the checkpoint (looked up by the batch's ``task`` string).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from importlib.resources import files
+
+import torch
+from huggingface_hub import ModelCard, ModelCardData
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
+from lerobot.utils.constants import ACTION
+
+from .configuration_hdflow import HDFlowConfig
+from .energy_model import EnergyModel, energy_contrastive_loss
+from .high_level_planner import HighLevelPlanner
+from .latent_dataset import LatentDataset, build_latent_dataset, check_success_flags, episode_success_table
+from .low_level_planner import LowLevelPlanner
+from .manifold_projection import ManifoldProjector
+from .world_model import WorldModel
+
+logger = logging.getLogger(__name__)
+
+STAGE_WORLD_MODEL, STAGE_PLANNER = 1, 2
+
+
+def make_world_model(config: HDFlowConfig) -> WorldModel:
+    return WorldModel(
+        {k: tuple(ft.shape) for k, ft in config.world_model_input_features.items()},
+        config.action_feature.shape[0],
+        use_rssm=config.use_rssm, action_conditioned=config.action_conditioned,
+        stoch_vars=config.stoch_num_vars, stoch_classes=config.stoch_num_classes, deter_dim=config.deter_dim,
+        hidden_dim=config.wm_hidden_dim, unimix=config.unimix, embed_dim=config.embed_dim,
+        rgb_backbone=config.vision_backbone, dinov2_model=config.dinov2_path,
+        finetune_dinov2=config.finetune_vision_backbone, dinov2_image_size=config.dinov2_image_size,
+        cnn_channels=config.cnn_channels, cnn_image_size=config.cnn_image_size,
+        decoder_image_size=config.decoder_image_size, recon_reduction=config.recon_reduction,
+        free_nats=config.kl_free_nats, kl_dyn_scale=config.kl_dyn_scale, kl_rep_scale=config.kl_rep_scale,
+        lambda_wm=config.lambda_wm, lambda_idm=config.lambda_idm, lambda_contrastive=config.contrastive_weight,
+        contrastive_dim=config.contrastive_projection_dim, contrastive_temperature=config.contrastive_temperature,
+        idm_hidden_dim=config.idm_hidden_dim, idm_num_layers=config.idm_num_layers,
+        goal_warmup_steps=config.goal_warmup_steps,
+    )  # fmt: skip
+
+
+def _transformer_sizes(config: HDFlowConfig) -> dict:
+    return {"num_layers": config.planner_num_layers, "num_heads": config.planner_num_heads,
+            "hidden_dim": config.planner_hidden_dim}
+
+
+def _schedule(config: HDFlowConfig) -> dict:
+    return {"num_train_steps": config.num_train_timesteps, "num_inference_steps": config.num_inference_steps,
+            "beta_start": config.beta_start, "beta_end": config.beta_end}
+
+
+def make_high_level_planner(config: HDFlowConfig, latent_dim: int) -> HighLevelPlanner:
+    return HighLevelPlanner(
+        latent_dim, config.plan_length, generator=config.high_level_generator, **_transformer_sizes(config),
+        **_schedule(config), cfg_dropout=config.cfg_dropout, cfg_scale=config.cfg_scale,
+        ebm_scale=config.ebm_guidance_scale, projection_window=tuple(config.projection_window),
+        projection_denoiser=config.projection_denoiser, projection_loss_source=config.projection_loss,
+        flow_ode_method=config.ode_solver, flow_ode_steps=config.ode_steps,
+    )
+
+
+def make_low_level_planner(config: HDFlowConfig, latent_dim: int) -> LowLevelPlanner:
+    # The flat `fd` variant generates the whole K*H trajectory towards the goal with this same module.
+    length = config.subgoal_interval if config.has_high_level else config.plan_length
+    return LowLevelPlanner(
+        latent_dim, length, generator=config.low_level_generator, **_transformer_sizes(config),
+        ode_method=config.ode_solver, ode_steps=config.ode_steps, ode_rtol=config.ode_rtol,
+        ode_atol=config.ode_atol, ode_max_evals=config.ode_max_evals, source=config.low_level_source,
+        held_start_noise=config.held_start_noise, **_schedule(config),
+    )
+
+
+def rms_distance(a: Tensor, b: Tensor) -> Tensor:
+    """Root-mean-square difference per latent dimension, (B, D) x (B, D) -> (B,)."""
+    return (a - b).square().mean(dim=-1).sqrt()
+
+
+class HDFlowPolicy(PreTrainedPolicy):
+    """Hierarchical Diffusion-Flow planning policy (see the module docstring and `HDFlowConfig`)."""
+
+    config_class = HDFlowConfig
+    name = "hdflow"
+
+    def __init__(self, config: HDFlowConfig, dataset_stats=None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.dataset_stats = dataset_stats
+        self.dataset_meta = dataset_meta
+        if dataset_meta is not None:
+            check_success_flags(dataset_meta, config.success_key)
+
+        self.world_model = make_world_model(config)
+        latent_dim = self.world_model.latent_dim
+        self.high_level = make_high_level_planner(config, latent_dim) if config.has_high_level else None
+        self.low_level = make_low_level_planner(config, latent_dim)
+        self.energy_model = None
+        if config.use_ebm_guidance:
+            self.energy_model = EnergyModel(
+                latent_dim, config.ebm_num_layers, config.ebm_num_heads, config.ebm_hidden_dim,
+                max_subgoals=config.plan_length,
+            )
+        self.projector = None
+        if config.use_manifold_projection:
+            self.projector = ManifoldProjector(config.plan_length, latent_dim, config.manifold_k,
+                                               config.manifold_variance)
+        # Optimiser steps taken (persistent: a resumed run continues in the right stage).
+        self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
+        # Goal latent per task of `config.goal_tasks` (medoid of its successful episodes' goal latents).
+        self.register_buffer("task_goals", torch.zeros(len(config.goal_tasks), latent_dim))
+        if config.training_stage == "planner":
+            self.world_model.requires_grad_(False)
+        self._latent_data: LatentDataset | None = None
+        self._success_table: Tensor | None = None
+        self._checked_batch = False
+        self.reset()
+
+    # ------------------------------------------------------------------ LeRobot contract
+    def get_optim_params(self) -> list:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self) -> None:
+        """Clear the MPC state (filter state, plan, goal); call at every environment reset."""
+        self._filter_state: dict[str, Tensor] | None = None
+        self._prev_action: Tensor | None = None
+        self._latent: Tensor | None = None
+        self._goal: Tensor | None = None
+        self._plan_start: Tensor | None = None  # latent the segment starts from (B, D)
+        self._segment: Tensor | None = None  # planned latents (B, H, D)
+        self._steps_done: Tensor | None = None  # actions executed since each row's last plan (B,)
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimiser step."""
+        self.training_step += 1
+
+    @property
+    def stage(self) -> int:
+        if self.config.training_stage == "world_model":
+            return STAGE_WORLD_MODEL
+        if self.config.training_stage == "planner":
+            return STAGE_PLANNER
+        return STAGE_WORLD_MODEL if int(self.training_step) < self.config.world_model_steps else STAGE_PLANNER
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Stage-1 loss on the batch, or stage-2 planner loss on as many static-dataset samples."""
+        if self.stage == STAGE_WORLD_MODEL:
+            loss, terms = self._world_model_loss(batch)
+        else:
+            loss, terms = self._planner_loss(self._batch_size(batch))
+        terms["stage"] = float(self.stage)
+        return loss, terms
+
+    # ------------------------------------------------------------------ stage 1
+    def _world_model_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict]:
+        cfg = self.config
+        obs_keys = list(cfg.world_model_input_features)
+        steps = cfg.sequence_length
+        for key in obs_keys:
+            if key not in batch:
+                raise KeyError(f"The batch has no '{key}', an input feature of this policy.")
+            if batch[key].dim() < 2 or batch[key].shape[1] != steps + 1:
+                raise ValueError(
+                    f"'{key}' has shape {tuple(batch[key].shape)}; stage 1 expects (B, sequence_length + 1 = "
+                    f"{steps + 1}, ...) windows from LeRobot's loader (observation_delta_indices)."
+                )
+        obs_seq = {k: batch[k][:, :steps] for k in obs_keys}
+        if cfg.goal_features:
+            goal_obs = {target: batch[key][:, 0] for key, target in cfg.goal_features.items()}
+        else:
+            # The extra far-future index, clamped by LeRobot to the episode's final frame.
+            goal_obs = {k: batch[k][:, steps] for k in obs_keys}
+        actions = batch[ACTION]
+        pad_mask = batch.get(f"{obs_keys[0]}_is_pad")
+        if pad_mask is None:
+            pad_mask = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+        else:
+            pad_mask = pad_mask[:, :steps].bool()
+        success = self._episode_success(batch)
+        return self.world_model.loss(obs_seq, actions, pad_mask, goal_obs, success)
+
+    def _episode_success(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """(B,) bool success flags: the batch's own `success_key` when present (raw dataset batches), else
+        looked up by `episode_index` (LeRobot's preprocessor drops non-observation features)."""
+        key = self.config.success_key
+        if key in batch:
+            return batch[key].reshape(batch[ACTION].shape[0], -1)[:, 0].bool()
+        if "episode_index" not in batch or self.dataset_meta is None:
+            raise KeyError(
+                f"The batch has no success flag '{key}' (nor an episode_index to look it up in the training "
+                "dataset). HDFlow trains on episodes flagged as successful or failed: add that per-frame bool "
+                "feature to the dataset, or name yours with --policy.success_key=<feature>."
+            )
+        if self._success_table is None:
+            self._success_table = episode_success_table(self.dataset_meta, key).to(batch[ACTION].device)
+        return self._success_table[batch["episode_index"].long().reshape(-1)]
+
+    # ------------------------------------------------------------------ stage 2
+    @staticmethod
+    def _batch_size(batch: Mapping[str, Tensor]) -> int:
+        for value in batch.values():
+            if isinstance(value, Tensor) and value.dim() > 0:
+                return value.shape[0]
+        raise ValueError("Cannot infer the batch size: the batch holds no tensor.")
+
+    def _enter_planner_stage(self) -> None:
+        """Freeze the world model and build the static latent dataset, goal latents and manifold bank."""
+        if self.dataset_meta is None:
+            raise RuntimeError(
+                "Stage 2 builds its static latent dataset from the training dataset, but this policy was "
+                "constructed without `dataset_meta` (lerobot-train passes it through make_policy)."
+            )
+        self.world_model.requires_grad_(False)
+        device = self.training_step.device
+        logger.info("HDFlow stage 2: world model frozen; building the static latent dataset.")
+        data = build_latent_dataset(self.world_model, self.config, self.dataset_meta, self.dataset_stats, device)
+        tasks = [str(t) for t in self.dataset_meta.tasks.index]
+        if len(tasks) < data.task_goals.shape[0]:
+            raise ValueError(f"The dataset's task table lists {len(tasks)} tasks but episodes use "
+                             f"{data.task_goals.shape[0]}.")
+        has_goal = data.task_has_goal.tolist()
+        self.config.goal_tasks = [task for task, ok in zip(tasks, has_goal, strict=False) if ok]
+        self.task_goals = data.task_goals[data.task_has_goal].clone()
+        if self.projector is not None:
+            self.projector.set_bank(data.manifold_bank(self.config.manifold_bank_size))
+        self._latent_data = data
+
+    def _planner_loss(self, batch_size: int) -> tuple[Tensor, dict]:
+        if self._latent_data is None:
+            self._enter_planner_stage()
+        cfg, data = self.config, self._latent_data
+        zero = self.training_step.new_zeros((), dtype=torch.float32)
+        hl_loss = proj_loss = ebm_loss = zero
+        terms: dict[str, float] = {}
+        plans = data.sample_plans(batch_size)
+        if self.high_level is None:
+            # Flat diffusion: the whole dense trajectory from z_start towards the goal.
+            ll_loss = self.low_level.loss(plans["plan"], plans["z_start"], plans["z_goal"])
+        else:
+            projector = self.projector if cfg.lambda_proj > 0 else None
+            hl_loss, extras = self.high_level.loss(plans["plan"], None, plans["z_start"], plans["z_goal"],
+                                                   projector=projector)
+            if "projection_loss" in extras:
+                proj_loss = extras["projection_loss"]
+            segments = data.sample_segments(batch_size)
+            ll_loss = self.low_level.loss(segments["segment"], segments["z_start"], segments["z_end"])
+        if self.energy_model is not None:
+            failed = data.sample_plans(batch_size, successful=False)
+            e_pos = self.energy_model(plans["plan"], None, plans["z_start"], plans["energy_goal"])
+            e_neg = self.energy_model(failed["plan"], None, failed["z_start"], failed["energy_goal"])
+            ebm_loss = energy_contrastive_loss(e_pos, e_neg)
+            terms.update(energy_success=e_pos.mean().item(), energy_failure=e_neg.mean().item())
+        loss = cfg.lambda_hl * hl_loss + cfg.lambda_ll * ll_loss + cfg.lambda_ebm * ebm_loss + cfg.lambda_proj * proj_loss
+        values = torch.stack([loss, hl_loss, ll_loss, ebm_loss, proj_loss]).detach().tolist()
+        terms.update(zip(["loss", "hl_loss", "ll_loss", "ebm_loss", "projection_loss"], values, strict=True))
+        return loss, terms
+
+    # ------------------------------------------------------------------ inference (MPC)
+    def _observe(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """Filter the batch's observation into the RSSM state; returns the current latent (B, D)."""
+        obs = {k: batch[k] for k in self.config.world_model_input_features}
+        batch_size = self._batch_size(obs)
+        if self._filter_state is None:
+            self._filter_state = self.world_model.initial_state(batch_size)
+        elif self._latent is not None and self._latent.shape[0] != batch_size:
+            raise ValueError(f"Batch size changed from {self._latent.shape[0]} to {batch_size} within an "
+                             "episode; call policy.reset() when the environments reset.")
+        self._filter_state = self.world_model.observe_step(self._filter_state, obs, self._prev_action)
+        self._latent = self.world_model.latent(self._filter_state)
+        return self._latent
+
+    def _goal_latent(self, batch: Mapping[str, Tensor], batch_size: int) -> Tensor:
+        cfg = self.config
+        if cfg.goal_features and all(k in batch for k in cfg.goal_features):
+            return self.world_model.encode_goal({target: batch[k] for k, target in cfg.goal_features.items()})
+        if len(cfg.goal_tasks) == 0:
+            raise RuntimeError(
+                "This policy holds no goal latent: it has not been through stage 2 (planner training), and "
+                f"the observation carries no goal keys ({cfg.goal_key_prefix}*). Train the planners first "
+                "(--policy.training_stage=both or planner)."
+            )
+        tasks = batch.get("task")
+        if isinstance(tasks, str):
+            tasks = [tasks] * batch_size
+        if tasks is None or any(t not in cfg.goal_tasks for t in tasks):
+            if len(cfg.goal_tasks) == 1:
+                if tasks is not None:
+                    logger.warning(f"Task {tasks[0]!r} is not one the policy was trained on; using the goal of "
+                                   f"its only training task {cfg.goal_tasks[0]!r}.")
+                return self.task_goals[0].expand(batch_size, -1)
+            raise ValueError(
+                f"Cannot pick a goal: the observation's task {tasks!r} is not one of the policy's training "
+                f"tasks {cfg.goal_tasks}, and it carries no goal keys ({cfg.goal_key_prefix}*)."
+            )
+        index = torch.tensor([cfg.goal_tasks.index(t) for t in tasks], device=self.task_goals.device)
+        return self.task_goals[index]
+
+    def _plan(self, rows: Tensor) -> None:
+        """Replan the given rows from their current latent: subgoals, then the segment to the first one."""
+        z_start, z_goal = self._latent[rows], self._goal[rows]
+        if self.high_level is None:
+            segment = self.low_level.sample(z_start, z_goal)[:, : self.config.subgoal_interval]
+        else:
+            subgoals = self.high_level.sample(z_start, z_goal, energy_model=self.energy_model,
+                                              ebm_scale=self.config.ebm_guidance_scale, projector=self.projector)
+            segment = self.low_level.sample(z_start, subgoals[:, 0])
+        if self._segment is None:
+            b, (h, d) = self._latent.shape[0], segment.shape[1:]
+            self._segment = segment.new_zeros(b, h, d)
+            self._plan_start = segment.new_zeros(b, d)
+            self._steps_done = torch.zeros(b, dtype=torch.long, device=segment.device)
+        self._segment[rows] = segment
+        self._plan_start[rows] = z_start
+        self._steps_done[rows] = 0
+
+    def _rows_to_replan(self) -> Tensor:
+        cfg = self.config
+        b = self._latent.shape[0]
+        if self._segment is None:
+            return torch.ones(b, dtype=torch.bool, device=self._latent.device)
+        replan = self._steps_done >= cfg.effective_replan_interval
+        if cfg.subgoal_reached_distance is not None:
+            replan |= rms_distance(self._latent, self._segment[:, -1]) < cfg.subgoal_reached_distance
+        if cfg.plan_drift_distance is not None:
+            done = self._steps_done.clamp(min=1) - 1
+            expected = torch.where((self._steps_done > 0)[:, None], self._segment[torch.arange(b), done],
+                                   self._plan_start)
+            replan |= rms_distance(self._latent, expected) > cfg.plan_drift_distance
+        return replan
+
+    def _idm_inputs(self, steps: Tensor) -> tuple[Tensor, Tensor]:
+        """(z_t, z_{t+1}) for the next action of each row, `steps` actions into its segment."""
+        rows = torch.arange(self._segment.shape[0], device=self._segment.device)
+        z_next = self._segment[rows, steps]
+        if self.config.idm_current_latent == "filtered":
+            return self._latent, z_next
+        z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
+        return z_now, z_next
+
+    def _start_step(self, batch: Mapping[str, Tensor]) -> None:
+        latent = self._observe(batch)
+        if self._goal is None:
+            self._goal = self._goal_latent(batch, latent.shape[0])
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One MPC step: filter, replan where needed, a_t = IDM(z_t, planned z_{t+1}) (B, action_dim)."""
+        self._start_step(batch)
+        replan = self._rows_to_replan()
+        if bool(replan.any()):
+            self._plan(torch.nonzero(replan).squeeze(1))
+        z_now, z_next = self._idm_inputs(self._steps_done)
+        action = self.world_model.inverse_dynamics(z_now, z_next)
+        self._steps_done += 1
+        self._prev_action = action
+        return action
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Filter the observation, plan from it and return the whole segment's actions (B, H, action_dim).
+
+        The chunk is open loop after its first action (future filtered latents are unknown): action i
+        maps planned latent i-1 (the current latent for i = 0) to planned latent i. The policy assumes the
+        whole chunk is executed before the next call.
+        """
+        self._start_step(batch)
+        self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
+        previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
+        actions = self.world_model.inverse_dynamics(previous, self._segment)
+        self._steps_done[:] = self._segment.shape[1]
+        self._prev_action = actions[:, -1]
+        return actions
+
+    # ------------------------------------------------------------------ Hub
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None
+                            ) -> ModelCard:
+        """LeRobot's model card, with HDFlow's own template (method, variant, stages, goals)."""
+        c = self.config
+        card_data = ModelCardData(
+            license=license or "apache-2.0", library_name="lerobot", pipeline_tag="robotics",
+            tags=sorted(set(tags or []) | {"robotics", "lerobot", model_type, "hdflow", "world-model", "planning"}),
+            model_name=model_type, datasets=dataset_repo_id,
+        )
+        context = _build_card_context(cfg, dataset_meta, c.input_features, c.output_features)
+        context["policy_repo_id"] = c.repo_id
+        generators = {"diffusion": "DDPM diffusion transformer", "flow": "rectified-flow transformer"}
+        encoders = "state MLPs" + (f", {c.vision_backbone} image encoder" if c.image_features else "")
+        context["hdflow"] = {
+            "variant": c.variant, "training_stage": c.training_stage, "world_model_steps": c.world_model_steps,
+            "latent": (f"{c.stoch_num_vars}x{c.stoch_num_classes} categorical + {c.deter_dim} deterministic"
+                       if c.use_rssm else "encoder features, no RSSM"),
+            "encoders": encoders,
+            "high_level": generators[c.high_level_generator] if c.has_high_level else "none (flat planner)",
+            "low_level": (generators[c.low_level_generator] if c.has_high_level
+                          else f"flat DDPM over the whole {c.plan_length}-step trajectory"),
+            "num_subgoals": c.num_subgoals, "subgoal_interval": c.subgoal_interval, "cfg_scale": c.cfg_scale,
+            "ebm": c.use_ebm_guidance, "ebm_scale": c.ebm_guidance_scale, "projection": c.use_manifold_projection,
+            "manifold_k": c.manifold_k, "replan_interval": c.effective_replan_interval,
+            "diffusion_steps": f"{c.num_train_timesteps} / {c.num_inference_steps}",
+            "ode": f"{c.ode_solver}, {c.ode_steps} steps", "goal_tasks": c.goal_tasks, "success_key": c.success_key,
+        }
+        template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
+        # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub
+        # uploads the card and the Hub validates it there.
+        return ModelCard.from_template(card_data, template_str=template, **context)

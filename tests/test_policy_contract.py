@@ -1,0 +1,233 @@
+"""HDFlowPolicy against LeRobot's policy contract, in process, on the tiny synthetic datasets."""
+
+import copy
+import math
+
+import pytest
+import torch
+from conftest import ACTION_DIM, TASK, TINY_POLICY_KWARGS
+from lerobot.configs import PreTrainedConfig
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
+from lerobot.utils.feature_utils import dataset_to_policy_features
+
+from lerobot_hdflow.configuration_hdflow import HDFlowConfig
+from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
+
+
+def make_tiny(dataset, **overrides):
+    """A tiny HDFlow policy built the way lerobot-train builds it, with its processors and metadata."""
+    meta = LeRobotDatasetMetadata(dataset.repo_id, root=dataset.root)
+    config = HDFlowConfig(**{**TINY_POLICY_KWARGS, "world_model_steps": 3, **overrides})
+    policy = make_policy(config, ds_meta=meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=meta.stats)
+    return policy, pre, post, meta
+
+
+def training_batches(dataset, config, batch_size=6, seed=0):
+    data = LeRobotDataset(dataset.repo_id, root=dataset.root,
+                          delta_timestamps=resolve_delta_timestamps(config, data_meta(dataset)))
+    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=True,
+                                         generator=torch.Generator().manual_seed(seed))
+    while True:
+        yield from loader
+
+
+def data_meta(dataset):
+    return LeRobotDatasetMetadata(dataset.repo_id, root=dataset.root)
+
+
+def train_steps(policy, pre, batches, steps, lr=1e-3):
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)
+    logs = []
+    policy.train()
+    for _ in range(steps):
+        loss, terms = policy.forward(pre(next(batches)))
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+        logs.append(terms)
+    return logs
+
+
+def observation(dataset, frame=0, batch_size=1):
+    """A raw observation dict (as lerobot-eval hands it to the preprocessor) of `batch_size` copies."""
+    item = LeRobotDataset(dataset.repo_id, root=dataset.root)[frame]
+    obs = {k: v[None].repeat(batch_size, *([1] * v.dim())) for k, v in item.items() if k.startswith("observation.")}
+    obs["task"] = [item["task"]] * batch_size
+    return obs
+
+
+@pytest.fixture(scope="module")
+def trained(point_dataset):
+    """A tiny policy after 3 world-model steps and 3 planner steps (both stages, Algorithm 1)."""
+    torch.manual_seed(0)
+    policy, pre, post, meta = make_tiny(point_dataset)
+    logs = train_steps(policy, pre, training_batches(point_dataset, policy.config), 6)
+    policy.eval()
+    return policy, pre, post, logs
+
+
+def test_policy_class_is_found_by_name():
+    assert get_policy_class("hdflow") is HDFlowPolicy
+    assert PreTrainedConfig.get_choice_class("hdflow") is HDFlowConfig
+
+
+def test_construction_with_paper_defaults(point_dataset):
+    meta = data_meta(point_dataset)
+    features = dataset_to_policy_features(meta.features)
+    config = HDFlowConfig(device="cpu")
+    config.output_features = {"action": features["action"]}
+    config.input_features = {k: ft for k, ft in features.items() if k != "action"}
+    policy = HDFlowPolicy(config)
+    # Paper defaults: 32x32 categorical + 1024 deterministic latent, DiT 4 layers / 8 heads / 512 wide.
+    assert policy.world_model.latent_dim == 2048
+    assert config.num_train_timesteps == 1000 and config.num_inference_steps == 100
+    assert (config.cfg_scale, config.ebm_guidance_scale, config.manifold_k) == (2.0, 0.1, 10)
+    assert (config.lambda_hl, config.lambda_ll, config.lambda_ebm, config.lambda_proj) == (1.0, 1.0, 0.1, 0.05)
+    assert (config.lambda_wm, config.lambda_idm, config.contrastive_weight) == (1.0, 0.1, 0.1)
+    assert config.ode_solver == "dopri5" and config.ode_steps == 20
+    assert len(policy.high_level.denoiser.backbone.blocks) == 4
+    assert policy.energy_model is not None and policy.projector is not None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"variant": "flat"}, "variant"),
+        ({"training_stage": "stage2"}, "training_stage"),
+        ({"ode_solver": "rk45"}, "ode_solver"),
+        ({"variant": "hf", "use_ebm_guidance": True}, "diffusion high-level planner"),
+        ({"variant": "fd", "use_manifold_projection": True}, "diffusion high-level planner"),
+        ({"variant": "hd", "low_level_source": "held_start"}, "rectified-flow source"),
+        ({"subgoal_interval": 0}, "subgoal_interval"),
+        ({"replan_interval": 50}, "replan_interval"),
+        ({"projection_window": (0.7, 0.2)}, "projection_window"),
+        ({"num_inference_steps": 2000}, "num_inference_steps"),
+        ({"sequence_length": 1}, "sequence_length"),
+    ],
+)
+def test_config_rejects_bad_values(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        HDFlowConfig(device="cpu", **kwargs)
+
+
+def test_variant_switches_resolve_from_the_variant():
+    assert HDFlowConfig(device="cpu").use_ebm_guidance is True
+    hf = HDFlowConfig(device="cpu", variant="hf")
+    assert (hf.use_ebm_guidance, hf.use_manifold_projection, hf.high_level_generator) == (False, False, "flow")
+    fd = HDFlowConfig(device="cpu", variant="fd", subgoal_interval=35, num_subgoals=20)
+    assert fd.plan_length == 700 and not fd.has_high_level
+
+
+def test_stage_one_windows_end_with_the_goal_frame(point_dataset):
+    """The extra far-future index is clamped by LeRobot to the episode's last frame (the goal)."""
+    config = HDFlowConfig(**TINY_POLICY_KWARGS)
+    meta = data_meta(point_dataset)
+    data = LeRobotDataset(point_dataset.repo_id, root=point_dataset.root,
+                          delta_timestamps=resolve_delta_timestamps(config, meta))
+    item = data[3]
+    episode = LeRobotDataset(point_dataset.repo_id, root=point_dataset.root)
+    last = episode[point_dataset.episode_length - 1]["observation.state"]
+    assert item["observation.state"].shape == (config.sequence_length + 1, 4)
+    assert torch.equal(item["observation.state"][-1], last)
+    assert item["observation.state_is_pad"][-1]
+    assert not item["observation.state_is_pad"][: config.sequence_length].any()
+
+
+def test_training_runs_both_stages_and_logs_every_term(trained):
+    _, _, _, logs = trained
+    assert [t["stage"] for t in logs] == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
+    for key in ("wm", "recon", "kl", "idm", "contrastive"):
+        assert key in logs[0]
+    for key in ("hl_loss", "ll_loss", "ebm_loss", "projection_loss"):
+        assert key in logs[-1] and math.isfinite(logs[-1][key])
+    assert logs[-1]["projection_loss"] > 0 and logs[-1]["ebm_loss"] > 0
+
+
+def test_world_model_is_frozen_in_stage_two(trained):
+    policy = trained[0]
+    assert not any(p.requires_grad for p in policy.world_model.parameters())
+    assert all(p.requires_grad for p in policy.low_level.parameters())
+
+
+def test_forward_leaves_the_batch_unchanged(point_dataset, trained):
+    policy, pre, _, _ = trained
+    batch = pre(next(training_batches(point_dataset, policy.config)))
+    before = {k: v.clone() if isinstance(v, torch.Tensor) else copy.deepcopy(v) for k, v in batch.items()}
+    for stage in ("world_model", "planner"):
+        policy.config.training_stage = stage
+        try:
+            policy.forward(batch)
+        finally:
+            policy.config.training_stage = "both"
+        assert batch.keys() == before.keys()
+        for key, value in before.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(batch[key], value), key
+            else:
+                assert batch[key] == value, key
+
+
+@pytest.mark.parametrize("batch_size", [1, 3])
+def test_select_action_returns_one_action_per_env_and_keeps_the_observation(point_dataset, trained, batch_size):
+    policy, pre, post, _ = trained
+    policy.reset()
+    obs = pre(observation(point_dataset, batch_size=batch_size))
+    before = {k: v.clone() for k, v in obs.items() if isinstance(v, torch.Tensor)}
+    for _ in range(policy.config.subgoal_interval + 2):  # crosses one replanning step
+        action = policy.select_action(obs)
+        assert action.shape == (batch_size, ACTION_DIM)
+        assert torch.isfinite(action).all()
+    assert all(torch.equal(obs[k], v) for k, v in before.items())
+    assert post(action).shape == (batch_size, ACTION_DIM)
+    chunk = policy.predict_action_chunk(obs)
+    assert chunk.shape == (batch_size, policy.config.subgoal_interval, ACTION_DIM)
+    policy.reset()
+    assert policy._filter_state is None and policy._segment is None
+
+
+def test_replans_every_subgoal_interval(point_dataset, trained, monkeypatch):
+    policy, pre, _, _ = trained
+    policy.reset()
+    calls = []
+    original = policy._plan
+    monkeypatch.setattr(policy, "_plan", lambda rows: (calls.append(rows.tolist()), original(rows)))
+    obs = pre(observation(point_dataset, batch_size=2))
+    for _ in range(2 * policy.config.subgoal_interval + 1):
+        policy.select_action(obs)
+    assert calls == [[0, 1]] * 3
+
+
+def test_goal_comes_from_the_stored_task_goal(point_dataset, trained):
+    policy, pre, _, _ = trained
+    assert policy.config.goal_tasks == [TASK]
+    obs = pre(observation(point_dataset, batch_size=2))
+    assert torch.equal(policy._goal_latent(obs, 2), policy.task_goals[[0, 0]])
+
+
+def test_save_and_load_round_trip_bit_exactly(point_dataset, trained, tmp_path):
+    policy, pre, _, _ = trained
+    policy.save_pretrained(tmp_path)
+    loaded = HDFlowPolicy.from_pretrained(tmp_path)
+    original, restored = policy.state_dict(), loaded.state_dict()
+    assert original.keys() == restored.keys()
+    for key, value in original.items():
+        assert torch.equal(value, restored[key]), key
+    assert loaded.config.goal_tasks == policy.config.goal_tasks
+    assert int(loaded.training_step) == 6 and loaded.stage == 2
+    obs = pre(observation(point_dataset))
+    actions = []
+    for p in (policy, loaded):
+        p.reset()
+        torch.manual_seed(3)
+        actions.append(p.select_action(obs))
+    assert torch.equal(actions[0], actions[1])
+
+
+def test_model_card_describes_hdflow(trained):
+    card = trained[0].generate_model_card("local/point", "hdflow", None, None)
+    text = str(card)
+    assert "HDFlow" in text and "rectified" in text.lower() and "--policy.path" in text
