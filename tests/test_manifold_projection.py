@@ -4,6 +4,7 @@ import io
 
 import pytest
 import torch
+from safetensors.torch import load_model, save_model
 
 from lerobot_hdflow.manifold_projection import ManifoldProjector, local_pca_basis, project_onto_local_subspace
 
@@ -132,3 +133,13 @@ def test_bank_state_dict_round_trip_bit_exact_with_different_sizes():
         assert torch.equal(dst.bank_mask, src.bank_mask)
     with pytest.raises(ValueError, match="Bank must be"):
         ManifoldProjector(3, 5).load_state_dict(state)
+
+
+def test_bank_safetensors_round_trip_as_in_lerobot_checkpoints(tmp_path):
+    src = ManifoldProjector(3, 4)
+    src.set_bank(torch.randn(9, 3, 4, generator=torch.Generator().manual_seed(9)))
+    save_model(src, str(tmp_path / "model.safetensors"))
+    dst = ManifoldProjector(3, 4)
+    dst.set_bank(torch.randn(4, 3, 4))
+    load_model(dst, str(tmp_path / "model.safetensors"))
+    assert torch.equal(dst.bank, src.bank) and torch.equal(dst.bank_mask, src.bank_mask)
