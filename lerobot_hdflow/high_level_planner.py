@@ -44,7 +44,7 @@ class HighLevelPlanner(nn.Module):
         noise prediction at z_l: free, an approximation); projection_loss_source: "tweedie" (cheap
         one-step Tweedie estimate of the noised training sample, default; paper-notes item 5) or
         "sample" (differentiable full sampling chain without guidance: expensive);
-        flow_ode_method / flow_ode_steps for generator="flow".
+        flow_ode_* (solver, steps, dopri5 tolerances and evaluation cap) for generator="flow".
     """
 
     def __init__(
@@ -69,6 +69,9 @@ class HighLevelPlanner(nn.Module):
         projection_loss_source: str = "tweedie",
         flow_ode_method: str = "dopri5",
         flow_ode_steps: int = 20,
+        flow_ode_rtol: float = 1e-3,
+        flow_ode_atol: float = 1e-4,
+        flow_ode_max_evals: int = 1000,
     ):
         super().__init__()
         if generator not in GENERATORS:
@@ -93,6 +96,7 @@ class HighLevelPlanner(nn.Module):
         self.projection_loss_source = projection_loss_source
         self.flow_ode_method = flow_ode_method
         self.flow_ode_steps = flow_ode_steps
+        self.flow_ode_tolerances = {"rtol": flow_ode_rtol, "atol": flow_ode_atol, "max_evals": flow_ode_max_evals}
         self.denoiser = SequenceDenoiser(
             latent_dim, max_subgoals, 2, hidden_dim, num_layers, num_heads, mlp_ratio, dropout
         )
@@ -222,7 +226,7 @@ class HighLevelPlanner(nn.Module):
                 v = self._guided_prediction(x_u, ts, context2, drop2, mask2, cfg_scale)
                 return v if maskf is None else v * maskf
 
-            return integrate(velocity, x, self.flow_ode_method, self.flow_ode_steps)
+            return integrate(velocity, x, self.flow_ode_method, self.flow_ode_steps, **self.flow_ode_tolerances)
 
         sched = self.schedule
         cache: dict[str, Tensor] = {}

@@ -173,6 +173,9 @@ def test_flow_high_level_planner_and_its_guidance_errors():
         hl.sample(zs, zg, energy_model=lambda *a: a[0].sum())
     with pytest.raises(ValueError, match="Unknown high-level generator"):
         HighLevelPlanner(D, K, generator="gan")
+    capped = _tiny_hl(generator="flow", flow_ode_method="dopri5", flow_ode_max_evals=5)
+    with pytest.raises(RuntimeError, match="max_evals=5"):
+        capped.sample(zs, zg)
 
 
 def test_high_level_loss_ignores_padding_and_returns_projection_loss():
