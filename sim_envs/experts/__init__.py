@@ -1,0 +1,17 @@
+"""Scripted experts: `make_expert(env, failure_mode=None, seed=None)` for the env's task."""
+
+from sim_envs.experts.base import FAILURE_MODES, Expert
+from sim_envs.experts.one_leg import OneLegExpert
+
+EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert}
+
+
+def make_expert(env, failure_mode: str | None = None, seed: int | None = None) -> Expert:
+    """The scripted expert for `env`'s task (env may be wrapped). Call `reset()` after each env reset."""
+    task = env.unwrapped.task
+    if task not in EXPERTS:
+        raise ValueError(f"No scripted expert for task {task!r}; experts exist for {tuple(EXPERTS)}")
+    return EXPERTS[task](env, failure_mode=failure_mode, seed=seed)
+
+
+__all__ = ["EXPERTS", "FAILURE_MODES", "Expert", "make_expert"]

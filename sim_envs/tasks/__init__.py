@@ -1,0 +1,15 @@
+"""Assembly task registry: task name -> AssemblyTask subclass."""
+
+from sim_envs.tasks.base import AssemblyTask
+from sim_envs.tasks.one_leg import OneLegTask
+
+TASKS: dict[str, type[AssemblyTask]] = {OneLegTask.name: OneLegTask}
+
+
+def make_task(name: str) -> AssemblyTask:
+    if name not in TASKS:
+        raise ValueError(f"Unknown task {name!r}; valid tasks: {tuple(TASKS)}")
+    return TASKS[name]()
+
+
+__all__ = ["TASKS", "AssemblyTask", "make_task"]

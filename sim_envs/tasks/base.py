@@ -1,0 +1,199 @@
+"""What an assembly task is, plus the reusable physical mechanisms tasks are built from.
+
+A task contributes an MJCF fragment (its parts with free joints, fixtures, mechanisms), places its parts
+for a randomisation level, runs its mechanisms once per control step, and judges progress through an
+ordered list of phases and a per-part assembled-pose check. `FrankaAssemblyEnv` only orchestrates:
+it latches phases in order and reports success when every phase is done and every part is assembled.
+New tasks (lamp, round_table, cabinet) subclass `AssemblyTask` and reuse `ScrewThread`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+
+# Pose tolerances of FurnitureBench's assembled-pose check.
+POSITION_TOLERANCE = 0.01
+ORIENTATION_COSINE = 0.94
+
+RANDOMNESS_LEVELS = ("low", "med", "high")
+
+
+def yaw_of(quat: np.ndarray) -> float:
+    """Heading (rotation about world z) of a body whose local z is roughly vertical."""
+    w, x, y, z = quat
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def body_axis(data: mujoco.MjData, body: int, axis: int = 2) -> np.ndarray:
+    return data.xmat[body].reshape(3, 3)[:, axis].copy()
+
+
+def wrap_angle(a: float, period: float = 2 * np.pi) -> float:
+    return float((a + period / 2) % period - period / 2)
+
+
+class AssemblyTask(ABC):
+    """Base class of the furniture tasks. Subclasses set the ClassVars and implement the abstract methods."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    max_episode_steps: ClassVar[int]
+    part_names: ClassVar[tuple[str, ...]]  # bodies with a free joint, in environment_state order
+    phase_names: ClassVar[tuple[str, ...]]
+
+    def __init__(self):
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+
+    @abstractmethod
+    def mjcf(self) -> str:
+        """A `<mujoco>` document whose sections are merged into the scene (see robot.build_model)."""
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Resolve names to ids once the scene is compiled. Subclasses extend this."""
+        self.model, self.data = model, data
+        self.part_bodies = np.array([model.body(n).id for n in self.part_names])
+        self.part_qpos = np.array([model.jnt_qposadr[model.body_jntadr[b]] for b in self.part_bodies])
+        self.part_dof = np.array([model.jnt_dofadr[model.body_jntadr[b]] for b in self.part_bodies])
+
+    @abstractmethod
+    def reset(self, rng: np.random.Generator, randomness: str) -> None:
+        """Place the parts (write data.qpos) for a randomisation level and reset mechanisms."""
+
+    def update(self) -> None:
+        """Run the task's mechanisms after each control step's physics (e.g. thread engagement)."""
+
+    @abstractmethod
+    def phase_done(self, phase: int) -> bool:
+        """Whether phase `phase` (0-based) is achieved in the current state; called in order by the env."""
+
+    @abstractmethod
+    def assembled_parts(self) -> dict[str, bool]:
+        """Per part: is it within pose tolerance of its assembled pose?"""
+
+    def place_part(self, name: str, pos, yaw: float = 0.0) -> None:
+        i = self.part_names.index(name)
+        adr = self.part_qpos[i]
+        self.data.qpos[adr : adr + 3] = pos
+        self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        self.data.qvel[self.part_dof[i] : self.part_dof[i] + 6] = 0.0
+
+    def part_poses(self) -> np.ndarray:
+        """(n_parts, 7) world poses: position and unit quaternion (w, x, y, z) with w >= 0."""
+        poses = np.concatenate([self.data.xpos[self.part_bodies], self.data.xquat[self.part_bodies]], axis=1)
+        poses[poses[:, 3] < 0, 3:] *= -1
+        return poses
+
+    def part_speeds(self) -> np.ndarray:
+        return np.array([np.linalg.norm(self.data.qvel[a : a + 3]) for a in self.part_dof])
+
+    def contacting(self, geoms_a: set[int], geoms_b: set[int]) -> bool:
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom1[i], d.contact.geom2[i]
+            if (g1 in geoms_a and g2 in geoms_b) or (g2 in geoms_a and g1 in geoms_b):
+                return True
+        return False
+
+    def body_geoms(self, body: int) -> set[int]:
+        m = self.model
+        return set(range(m.body_geomadr[body], m.body_geomadr[body] + m.body_geomnum[body]))
+
+
+@dataclass
+class ScrewThread:
+    """A threaded hole: rotation of the inserted part is coupled to its descent.
+
+    A follower body inside the hole (child of `host`) has a slide-z and a hinge-z joint tied by a joint
+    equality (slide = pitch / 2pi * hinge, right-hand thread: turning clockwise seen from above screws
+    in). Its floor geom stops the part at `floor_depth` below the host's top surface. When the part's
+    bottom rests on the floor, upright (tilt < `max_tilt`) and centred (< `max_offset`), the thread
+    engages: an initially inactive weld ties the part to the follower, so from then on the part can
+    only move along the helix, down by at most `travel`. Hinge friction makes the thread self-locking.
+    """
+
+    name: str
+    host: str
+    part: str
+    pos: tuple[float, float, float]  # hole axis at the host's top surface, in the host frame
+    part_half_length: float  # from the part's origin to its bottom end along its local z
+    hole_half_width: float
+    pitch: float = 0.008
+    travel: float = 0.010
+    floor_depth: float = 0.006
+    max_tilt: float = np.deg2rad(5.0)
+    max_offset: float = 0.004
+    friction: float = 0.03
+
+    @property
+    def follower(self) -> str:
+        return f"{self.name}_follower"
+
+    def mjcf_body(self) -> str:
+        x, y, z = self.pos
+        w = self.hole_half_width - 0.0005
+        return f"""
+        <body name="{self.follower}" pos="{x} {y} {z - self.floor_depth}">
+          <inertial pos="0 0 0" mass="0.005" diaginertia="1e-6 1e-6 1e-6"/>
+          <joint name="{self.name}_slide" type="slide" axis="0 0 1" range="{-self.travel} 0" armature="0.01" damping="0.2"/>
+          <joint name="{self.name}_hinge" type="hinge" axis="0 0 1" armature="0.0005" damping="0.002" frictionloss="{self.friction}"/>
+          <geom name="{self.name}_floor" type="box" pos="0 0 -0.001" size="{w} {w} 0.001" rgba="0.6 0.6 0.65 1" contype="1" conaffinity="3"/>
+        </body>"""
+
+    def mjcf_equality(self) -> str:
+        k = self.pitch / (2 * np.pi)
+        return f"""
+        <joint name="{self.name}_helix" joint1="{self.name}_slide" joint2="{self.name}_hinge" polycoef="0 {k:.8f} 0 0 0" solref="0.004 1"/>
+        <weld name="{self.name}_engage" body1="{self.follower}" body2="{self.part}" active="false" solref="0.004 1"/>"""
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        self.model, self.data = model, data
+        self.follower_body = model.body(self.follower).id
+        self.host_body = model.body(self.host).id
+        self.part_body = model.body(self.part).id
+        self.weld = model.equality(f"{self.name}_engage").id
+        self.slide_qpos = model.jnt_qposadr[model.joint(f"{self.name}_slide").id]
+
+    def reset(self) -> None:
+        self.data.eq_active[self.weld] = 0
+
+    @property
+    def engaged(self) -> bool:
+        return bool(self.data.eq_active[self.weld])
+
+    @property
+    def descent(self) -> float:
+        """How far the thread has been screwed in (m, 0 .. travel)."""
+        return float(-self.data.qpos[self.slide_qpos])
+
+    def part_bottom_in_follower(self) -> tuple[np.ndarray, float]:
+        """Part bottom point in the follower frame, and the part's tilt from the hole axis (rad)."""
+        d = self.data
+        f_rot = d.xmat[self.follower_body].reshape(3, 3)
+        p_rot = d.xmat[self.part_body].reshape(3, 3)
+        bottom = d.xpos[self.part_body] - self.part_half_length * p_rot[:, 2]
+        local = f_rot.T @ (bottom - d.xpos[self.follower_body])
+        tilt = float(np.arccos(np.clip(f_rot[:, 2] @ p_rot[:, 2], -1.0, 1.0)))
+        return local, tilt
+
+    def try_engage(self) -> bool:
+        """Engage the thread if the part sits upright and centred on the floor. Returns engaged."""
+        if self.engaged:
+            return True
+        local, tilt = self.part_bottom_in_follower()
+        if tilt < self.max_tilt and np.hypot(local[0], local[1]) < self.max_offset and -0.001 < local[2] < 0.002:
+            d, m = self.data, self.model
+            # The weld holds the part centred and upright on the floor at its current heading.
+            f_quat, p_quat, rel = d.xquat[self.follower_body], d.xquat[self.part_body], np.empty(4)
+            mujoco.mju_mulQuat(rel, np.array([f_quat[0], *-f_quat[1:]]), p_quat)
+            heading = yaw_of(rel)
+            m.eq_data[self.weld, 3:6] = [0.0, 0.0, self.part_half_length + 0.0005]
+            m.eq_data[self.weld, 6:10] = [np.cos(heading / 2), 0.0, 0.0, np.sin(heading / 2)]
+            m.eq_data[self.weld, 0:3] = 0.0
+            d.eq_active[self.weld] = 1
+        return self.engaged
