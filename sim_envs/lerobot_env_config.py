@@ -1,0 +1,180 @@
+"""LeRobot ``EnvConfig`` for the Franka assembly suite (``--env.type=franka_assembly``).
+
+    lerobot-eval --env.type=franka_assembly --env.task=one_leg --env.randomness=low \
+        --env.obs_type=state --policy.path=<checkpoint>
+
+The gymnasium ids are registered by ``sim_envs/__init__.py``, which Python imports before this module,
+so LeRobot's forkserver workers (which unpickle this config) can always ``gym.make`` them.
+
+Feature keys follow LeRobot's ``preprocess_observation``: ``agent_pos`` -> ``observation.state``,
+``environment_state`` -> ``observation.environment_state``, camera ``pixels/<cam>`` ->
+``observation.images.<cam>``. They are read from the env's own observation space, so they always match
+what the env returns (state sizes depend on the task's number of parts).
+"""
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+from sim_envs import GYM_IDS
+
+# Per-dimension names, written into dataset metadata by the recorder (layout from the env contract).
+STATE_NAMES = [
+    *(f"ee_pos_{a}" for a in "xyz"),
+    *(f"ee_quat_{a}" for a in "wxyz"),
+    *(f"ee_lin_vel_{a}" for a in "xyz"),
+    *(f"ee_ang_vel_{a}" for a in "xyz"),
+    "gripper_width",
+]
+ACTION_NAMES = [
+    *(f"delta_ee_pos_{a}" for a in "xyz"),
+    *(f"delta_ee_quat_{a}" for a in "wxyz"),
+    "gripper",
+]
+POSE_NAMES = [*(f"pos_{a}" for a in "xyz"), *(f"quat_{a}" for a in "wxyz")]
+
+
+def lerobot_key(env_key: str) -> str:
+    """LeRobot feature key of a flattened env observation key (as ``preprocess_observation`` maps it)."""
+    if env_key == "agent_pos":
+        return OBS_STATE
+    if env_key == "environment_state":
+        return OBS_ENV_STATE
+    if env_key.startswith("pixels/"):
+        return f"{OBS_IMAGES}.{env_key.removeprefix('pixels/')}"
+    raise ValueError(f"Observation key {env_key!r} has no LeRobot mapping.")
+
+
+def flat_observation_spaces(observation_space: gym.spaces.Dict) -> dict[str, gym.spaces.Box]:
+    """``{"agent_pos": Box, "environment_state": Box, "pixels/front": Box, ...}`` of a Dict space."""
+    flat = {}
+    for key, space in observation_space.spaces.items():
+        if isinstance(space, gym.spaces.Dict):
+            flat.update({f"{key}/{cam}": cam_space for cam, cam_space in space.spaces.items()})
+        else:
+            flat[key] = space
+    return flat
+
+
+def flat_observation(observation: dict) -> dict:
+    """Flatten one observation the same way as :func:`flat_observation_spaces`."""
+    flat = {}
+    for key, value in observation.items():
+        if isinstance(value, dict):
+            flat.update({f"{key}/{cam}": img for cam, img in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
+def feature_type(env_key: str) -> FeatureType:
+    if env_key == "agent_pos":
+        return FeatureType.STATE
+    if env_key == "environment_state":
+        return FeatureType.ENV
+    return FeatureType.VISUAL
+
+
+@lru_cache(maxsize=16)
+def env_spec(task: str, obs_type: str, image_size: int, use_depth: bool) -> dict:
+    """Spaces, fps and episode limit of one env configuration, read from a throwaway instance."""
+    from sim_envs.env import FrankaAssemblyEnv  # MuJoCo import deferred to first use
+
+    env = FrankaAssemblyEnv(task=task, obs_type=obs_type, image_size=image_size, use_depth=use_depth)
+    try:
+        return {
+            "observation_space": env.observation_space,
+            "action_space": env.action_space,
+            "fps": env.metadata["render_fps"],
+            "max_episode_steps": env._max_episode_steps,
+        }
+    finally:
+        env.close()
+
+
+def _check_choice(option: str, value, valid) -> None:
+    if value not in valid:
+        raise ValueError(f"{option}={value!r} is not valid. Valid values: {', '.join(map(str, valid))}.")
+
+
+@EnvConfig.register_subclass("franka_assembly")
+@dataclass
+class FrankaAssemblyEnvConfig(EnvConfig):
+    """MuJoCo Franka Panda furniture assembly (FurnitureBench-style), 10 Hz delta-EE control.
+
+    ``episode_length=None`` keeps the task's own limit (one_leg 700 steps, lamp 1100); a number adds a
+    gymnasium ``TimeLimit`` at that many steps. ``image_size`` only matters for the ``pixels`` and
+    ``pixels_state`` observation types; ``use_depth`` is rejected for now (see ``__post_init__``).
+    """
+
+    task: str = "one_leg"
+    randomness: str = "low"
+    obs_type: str = "state"
+    image_size: int = 224
+    use_depth: bool = False
+    episode_length: int | None = None
+    fps: int = 10
+    render_mode: str = "rgb_array"
+
+    def __post_init__(self):
+        from sim_envs.env import VALID_OBS_TYPES, VALID_RANDOMNESS, VALID_TASKS
+
+        _check_choice("--env.task", self.task, VALID_TASKS)
+        if self.task not in GYM_IDS:
+            raise ValueError(
+                f"Task {self.task!r} exists in sim_envs.env but has no gymnasium id; add it to sim_envs.GYM_IDS."
+            )
+        _check_choice("--env.randomness", self.randomness, VALID_RANDOMNESS)
+        _check_choice("--env.obs_type", self.obs_type, VALID_OBS_TYPES)
+        _check_choice("--env.render_mode", self.render_mode, ["rgb_array"])
+        if self.use_depth:
+            # The env returns depth as float32 metres inside "pixels", and LeRobot's preprocess_observation
+            # asserts that every "pixels" entry is a uint8 image, so the eval loop would crash.
+            raise ValueError(
+                "--env.use_depth=true is not supported with LeRobot's eval loop yet (its preprocess_observation "
+                "accepts only uint8 camera images); use --env.use_depth=false."
+            )
+        if self.image_size <= 0:
+            raise ValueError(f"--env.image_size must be positive, got {self.image_size}.")
+        if self.episode_length is not None and self.episode_length <= 0:
+            raise ValueError(
+                f"--env.episode_length must be positive (or None for the task's limit), got {self.episode_length}."
+            )
+
+        spec = env_spec(self.task, self.obs_type, self.image_size, self.use_depth)
+        if self.fps != spec["fps"]:
+            raise ValueError(
+                f"--env.fps={self.fps} does not match the simulator's control rate of {spec['fps']} Hz; "
+                f"leave --env.fps at {spec['fps']}."
+            )
+        spaces = flat_observation_spaces(spec["observation_space"])
+        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=spec["action_space"].shape)}
+        self.features.update(
+            {key: PolicyFeature(type=feature_type(key), shape=space.shape) for key, space in spaces.items()}
+        )
+        self.features_map = {ACTION: ACTION, **{key: lerobot_key(key) for key in spaces}}
+
+    @property
+    def package_name(self) -> str:
+        return "sim_envs"
+
+    @property
+    def gym_id(self) -> str:
+        return GYM_IDS[self.task]
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = {
+            "randomness": self.randomness,
+            "obs_type": self.obs_type,
+            "image_size": self.image_size,
+            "use_depth": self.use_depth,
+            "render_mode": self.render_mode,
+        }
+        if self.episode_length is not None:
+            kwargs["max_episode_steps"] = self.episode_length  # consumed by gym.make -> TimeLimit
+        return kwargs
