@@ -99,14 +99,14 @@ class OneLegExpert(Expert):
 
     def _state_px_above(self) -> Goal:
         pos, _ = self._top()
-        g = Goal(np.array([pos[0] - self._face_reach() - PAD_HALF - 0.03, pos[1], Z_SAFE]), 0.0, CLOSE, 0.025)
+        g = Goal(np.array([pos[0] - self._face_reach() - PAD_HALF - 0.02, pos[1], Z_SAFE]), 0.0, CLOSE, 0.025)
         if self.target_reached(g, tol=0.01):
             self._go("px_down")
         return g
 
     def _state_px_down(self) -> Goal:
         pos, _ = self._top()
-        g = Goal(np.array([pos[0] - self._face_reach() - PAD_HALF - 0.03, pos[1], Z_PUSH]), 0.0, CLOSE, 0.025)
+        g = Goal(np.array([pos[0] - self._face_reach() - PAD_HALF - 0.02, pos[1], Z_PUSH]), 0.0, CLOSE, 0.025)
         if self.target_reached(g, tol=0.005):
             self._go("px_push")
         return g
@@ -134,14 +134,14 @@ class OneLegExpert(Expert):
 
     def _state_py_above(self) -> Goal:
         pos, _ = self._top()
-        g = Goal(np.array([pos[0], pos[1] + self._face_reach() + PAD_HALF + 0.03, Z_SAFE]), np.pi / 2, CLOSE, 0.025)
+        g = Goal(np.array([pos[0], pos[1] + self._face_reach() + PAD_HALF + 0.02, Z_SAFE]), np.pi / 2, CLOSE, 0.025)
         if self.target_reached(g, tol=0.01):
             self._go("py_down")
         return g
 
     def _state_py_down(self) -> Goal:
         pos, _ = self._top()
-        g = Goal(np.array([pos[0], pos[1] + self._face_reach() + PAD_HALF + 0.03, Z_PUSH]), np.pi / 2, CLOSE, 0.025)
+        g = Goal(np.array([pos[0], pos[1] + self._face_reach() + PAD_HALF + 0.02, Z_PUSH]), np.pi / 2, CLOSE, 0.025)
         if self.target_reached(g, tol=0.005):
             self._go("py_push")
         return g

@@ -2,7 +2,7 @@
 
 Parts are simple primitives at (approximately) FurnitureBench's square-table sizes: a 16 x 16 x 2 cm
 tabletop with four threaded corner holes and 8 cm legs of 25 mm diameter. The U-shaped fixture is
-fixed to the table; its inner corner (back wall at x = 0.66 m, right wall at y = -0.10 m) defines the
+fixed to the table; its inner corner (back wall at x = 0.70 m, right wall at y = -0.10 m) defines the
 tabletop's assembled pose. The five phases, each latched in order by the env:
 
 1. push_tabletop: the tabletop sits in the fixture corner (pose check below);
@@ -38,15 +38,15 @@ BOTTOM_PLATE = 0.002
 LEG_RADIUS = 0.0125
 LEG_HALF_LENGTH = 0.04
 
-FIXTURE_BACK_X = 0.66  # inner face of the back wall
+FIXTURE_BACK_X = 0.70  # inner face of the back wall
 FIXTURE_RIGHT_Y = -0.10  # inner face of the right wall
-FIXTURE_LEFT_Y = 0.26
+FIXTURE_LEFT_Y = 0.32
 WALL_HALF_THICKNESS = 0.01
 WALL_HALF_HEIGHT = 0.02
 
 ASSEMBLED_TOP_XY = np.array([FIXTURE_BACK_X - TOP_HALF, FIXTURE_RIGHT_Y + TOP_HALF])
-TABLETOP_NOMINAL = np.array([0.42, 0.07])
-LEG_NOMINAL = np.array([0.45, -0.22])
+TABLETOP_NOMINAL = np.array([0.46, 0.07])
+LEG_NOMINAL = np.array([0.48, -0.22])
 
 HOLE_XY = tuple((sx * HOLE_OFFSET, sy * HOLE_OFFSET) for sx in (1, -1) for sy in (1, -1))
 
@@ -160,12 +160,15 @@ class OneLegTask(AssemblyTask):
                 float(rng.uniform(-np.pi / 4, np.pi / 4)),
                 LEG_NOMINAL + rng.uniform(-0.05, 0.05, 2),
             )
-        top = np.array([rng.uniform(0.34, 0.48), rng.uniform(0.02, 0.14)])
+        top = np.array([rng.uniform(0.42, 0.52), rng.uniform(0.02, 0.14)])
         yaw = float(rng.uniform(-np.pi, np.pi))
         while True:
-            leg = np.array([rng.uniform(0.32, 0.68), rng.uniform(-0.34, 0.36)])
-            # outside the fixture/push corridor (y in [-0.14, 0.30]) and inside the arm's comfortable reach
-            if (leg[1] < -0.14 or leg[1] > 0.30) and 0.38 < np.linalg.norm(leg) < 0.72:
+            # beside the fixture on either side, clear of its walls and of the tabletop's pushing corridor
+            if rng.uniform() < 0.7:
+                leg = np.array([rng.uniform(0.30, 0.70), rng.uniform(-0.36, -0.14)])
+            else:
+                leg = np.array([rng.uniform(0.30, 0.56), rng.uniform(0.36, 0.44)])
+            if 0.38 < np.linalg.norm(leg) < 0.72:
                 return top, yaw, leg
 
     def reset(self, rng, randomness) -> None:
