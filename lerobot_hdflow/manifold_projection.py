@@ -6,6 +6,11 @@ similarity; those neighbours are forward-diffused to noise level l-1; the rank-r
 neighbours (r the fewest components keeping ``variance_retention`` of their variance) gives U and
 the local mean mu; the guided sample is replaced by P(z) = mu + U U^T (z - mu). A subgoal sequence
 is treated as one vector of K*D numbers (restricted to the query's valid subgoal slots).
+
+Note: k neighbours span at most k-1 directions, so in K*D dimensions the projection keeps little
+of the sample's own noise: the projected sample carries roughly the neighbour mean's noise
+(about 1/sqrt(k) of the level's noise norm). That is what the literal method does; the ablation
+switch (no projection) is the way to measure its effect.
 """
 
 from __future__ import annotations
