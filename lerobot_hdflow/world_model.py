@@ -204,7 +204,8 @@ class ConvDecoder(nn.Module):
 
 
 class ObservationDecoder(nn.Module):
-    """p(o_t | h_t, z_t): one MLP for all state vectors (symlog space) and a ConvDecoder per image/depth key."""
+    """p(o_t | h_t, z_t): one MLP for all state vectors (symlog space) and one ConvDecoder for all image
+    and depth features, stacked along channels (as DreamerV3 decodes all cameras with one network)."""
 
     def __init__(self, feature_shapes: Mapping[str, Sequence[int]], kinds: Mapping[str, str], latent_dim: int,
                  hidden_dim: int = 512, num_layers: int = 2, cnn_channels: int = 32, image_size: int = 64,
@@ -217,18 +218,20 @@ class ObservationDecoder(nn.Module):
         self.state_keys = [k for k in feature_shapes if kinds[k] == "state"]
         self.state_dims = [feature_shapes[k][0] for k in self.state_keys]
         self.image_keys = [k for k in feature_shapes if kinds[k] != "state"]
+        self.image_channels = [feature_shapes[k][0] for k in self.image_keys]
         self.state_head = mlp(latent_dim, hidden_dim, sum(self.state_dims), num_layers) if self.state_keys else None
-        self.image_heads = nn.ModuleList(
-            ConvDecoder(latent_dim, feature_shapes[k][0], cnn_channels, image_size) for k in self.image_keys
-        )
+        self.image_head = None
+        if self.image_keys:
+            self.image_head = ConvDecoder(latent_dim, sum(self.image_channels), cnn_channels, image_size)
 
     def forward(self, latent: Tensor) -> dict[str, Tensor]:
         """latent (N, D) -> key -> prediction: symlog state (N, D_k) or image (N, C, image_size, image_size)."""
         preds: dict[str, Tensor] = {}
         if self.state_head is not None:
             preds.update(zip(self.state_keys, self.state_head(latent).split(self.state_dims, dim=-1), strict=True))
-        for key, head in zip(self.image_keys, self.image_heads, strict=True):
-            preds[key] = head(latent)
+        if self.image_head is not None:
+            images = self.image_head(latent).split(self.image_channels, dim=1)
+            preds.update(zip(self.image_keys, images, strict=True))
         return preds
 
     def targets(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:

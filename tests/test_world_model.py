@@ -206,24 +206,23 @@ def test_contrastive_is_zero_and_flagged_without_negatives_or_anchors(all_succes
 
 
 def test_contrastive_pulls_success_latents_toward_goal_and_away_from_failures():
-    # Only the contrastive term, and a few more categorical variables than TINY so 40 steps suffice.
-    wm = make_model(lambda_wm=0.0, lambda_idm=0.0, lambda_contrastive=1.0, stoch_vars=8, stoch_classes=8)
+    # Only the contrastive term. Eval mode trains on posterior modes (straight-through gradients
+    # still flow), so the test measures the objective's pull rather than categorical sampling noise.
+    wm = make_model(lambda_wm=0.0, lambda_idm=0.0, lambda_contrastive=1.0, stoch_vars=8, stoch_classes=8).eval()
     obs, actions, pad, goal, success = make_batch(batch=6, steps=5)
 
     def similarity_gap():
         with torch.no_grad():
-            wm.eval()
             f = wm.contrastive_head
             proj = torch.nn.functional.normalize(f(wm.latent(wm.observe(obs, actions))), dim=-1)
             goal_proj = torch.nn.functional.normalize(f(wm.encode_goal(goal)), dim=-1)
-            wm.train()
             to_goal = (proj[success] * goal_proj[success][:, None]).sum(-1).mean()
             to_fail = (proj[success].flatten(0, 1) @ proj[~success].flatten(0, 1).T).mean()
             return (to_goal - to_fail).item()
 
     before = similarity_gap()
     opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
-    for _ in range(40):
+    for _ in range(30):
         loss, _ = wm.loss(obs, actions, pad, goal, success)
         opt.zero_grad()
         loss.backward()
