@@ -222,12 +222,16 @@ class ObservationEncoder(nn.Module):
         if missing:
             raise ValueError(f"Observation is missing features {missing}; expected {list(self.feature_shapes)}.")
         checks = []
+        batch_shape = None
         for key, shape in self.feature_shapes.items():
             x = obs[key]
             if tuple(x.shape[batch_dims:]) != shape or x.dim() != batch_dims + len(shape):
                 raise ValueError(
                     f"Feature '{key}' has shape {tuple(x.shape)}; expected {batch_dims} batch dim(s) + {shape}."
                 )
+            batch_shape = batch_shape or tuple(x.shape[:batch_dims])
+            if tuple(x.shape[:batch_dims]) != batch_shape:
+                raise ValueError(f"Feature '{key}' has batch dims {tuple(x.shape[:batch_dims])}, others {batch_shape}.")
             if not x.is_floating_point():
                 raise ValueError(f"Feature '{key}' has dtype {x.dtype}; expected a float tensor (images in [0, 1]).")
             checks.append(torch.isfinite(x).all())
@@ -249,6 +253,10 @@ class ObservationEncoder(nn.Module):
     def forward(self, obs: Mapping[str, Tensor]) -> Tensor:
         """obs: key -> (N, *shape) -> e (N, out_dim). Validates the inputs first."""
         self.validate(obs, batch_dims=1)
+        return self.embed(obs)
+
+    def embed(self, obs: Mapping[str, Tensor]) -> Tensor:
+        """`forward` without validation, for callers that validated already (key -> (N, *shape))."""
         dinov2_feats = {}
         if self.dinov2 is not None:
             # One backbone call for all cameras.

@@ -7,7 +7,11 @@ Readings of the paper this module follows (see /work/shared/reference/paper-note
   mix) plus a 1024-wide GRU state h_t; planners work on the combined latent [h_t, z_t] (`latent`).
 - **Dynamics.** The paper writes h_{t+1} = f(h_t, z_t) with no action. `action_conditioned=False`
   (default) follows that literally; `action_conditioned=True` uses h_{t+1} = f(h_t, z_t, a_t) as in
-  Dreamer. Either way the prior is p(z_t | h_t) and the posterior q(z_t | h_t, e_t).
+  Dreamer. Either way the prior is p(z_t | h_t) and the posterior q(z_t | h_t, e_t). The literal
+  reading is workable because HDFlow never imagines with the prior: planning happens in latent space
+  by the generative planners and actions come from the inverse dynamics model, so the world model
+  only filters observations (posterior). Without actions the prior predicts the next latent averaged
+  over the data's behaviour (successful and failed), which only shapes the latent through the KL.
 - **Objective.** L_WM = reconstruction + KL, with the KL split DreamerV3-style into a dynamics term
   KL(sg(q) || p) and a representation term KL(q || sg(p)), weighted 0.5 / 0.1, each clipped below at
   `free_nats` (1 nat, summed over the 32 variables) so that it gives no gradient once small. The
@@ -379,7 +383,7 @@ class WorldModel(nn.Module):
         first = obs_seq[next(iter(self.feature_shapes))]
         batch, steps = first.shape[:2]
         flat = {k: obs_seq[k].flatten(0, 1) for k in self.feature_shapes}
-        return self.encoder(flat).unflatten(0, (batch, steps))
+        return self.encoder.embed(flat).unflatten(0, (batch, steps))
 
     def _rollout(self, embed: Tensor, actions: Tensor | None, state: State | None, sample: bool
                  ) -> tuple[State, Tensor | None]:

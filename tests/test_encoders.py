@@ -167,3 +167,11 @@ def test_world_model_trains_with_tiny_dinov2(tiny_dinov2_path):
                           torch.tensor([True, False]))
     loss.backward()
     assert torch.isfinite(loss) and terms["contrastive_active"] == 1.0
+
+
+def test_inconsistent_batch_dims_rejected():
+    enc = cnn_encoder()
+    obs = random_obs()
+    obs["observation.state"] = torch.randn(2, 5)
+    with pytest.raises(ValueError, match="batch dims"):
+        enc(obs)
