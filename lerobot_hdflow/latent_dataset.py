@@ -82,6 +82,31 @@ def episode_success_table(dataset_meta, success_key: str) -> Tensor:
     return table
 
 
+def check_training_data(dataset_meta, config) -> Tensor:
+    """Fail early (at policy construction) on data HDFlow cannot learn from; returns the success table."""
+    success = episode_success_table(dataset_meta, config.success_key)
+    lengths = torch.as_tensor(dataset_meta.episodes["length"])
+    long_enough = lengths >= config.subgoal_interval + 1
+    if not long_enough.any():
+        raise ValueError(
+            f"No episode is long enough for subgoal_interval={config.subgoal_interval}: every one of the "
+            f"{len(lengths)} episodes has fewer than {config.subgoal_interval + 1} frames (longest: "
+            f"{int(lengths.max())}). Lower --policy.subgoal_interval."
+        )
+    if not (success & long_enough).any():
+        raise ValueError(
+            f"The dataset has no successful episode (of at least {config.subgoal_interval + 1} frames, success "
+            f"flag '{config.success_key}'); HDFlow's planners learn from successful episodes."
+        )
+    if config.needs_failed_episodes and success.all():
+        raise ValueError(
+            "The dataset has no failed episode, but the energy model and the contrastive loss learn from "
+            "failed episodes. Record failures, or switch both off with --policy.use_ebm_guidance=false "
+            "--policy.contrastive_weight=0."
+        )
+    return success
+
+
 def _read_episode(dataset, ep_from: int, ep_to: int, keys: list[str]) -> dict[str, Tensor]:
     """All frames [ep_from, ep_to) of `keys` as (T, ...) tensors, READ_WINDOW frames per access."""
     chunks: dict[str, list[Tensor]] = {k: [] for k in keys}

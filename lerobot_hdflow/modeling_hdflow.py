@@ -32,7 +32,7 @@ from lerobot.utils.constants import ACTION
 from .configuration_hdflow import HDFlowConfig
 from .energy_model import EnergyModel, energy_contrastive_loss
 from .high_level_planner import HighLevelPlanner
-from .latent_dataset import LatentDataset, build_latent_dataset, check_success_flags, episode_success_table
+from .latent_dataset import LatentDataset, build_latent_dataset, check_training_data
 from .low_level_planner import LowLevelPlanner
 from .manifold_projection import ManifoldProjector
 from .world_model import WorldModel
@@ -109,8 +109,8 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.config = config
         self.dataset_stats = dataset_stats
         self.dataset_meta = dataset_meta
-        if dataset_meta is not None:
-            check_success_flags(dataset_meta, config.success_key)
+        # Per-episode success flags of the training dataset (None without one, e.g. in lerobot-eval).
+        self._success_table = None if dataset_meta is None else check_training_data(dataset_meta, config)
 
         self.world_model = make_world_model(config)
         latent_dim = self.world_model.latent_dim
@@ -133,7 +133,6 @@ class HDFlowPolicy(PreTrainedPolicy):
         if config.training_stage == "planner":
             self.world_model.requires_grad_(False)
         self._latent_data: LatentDataset | None = None
-        self._success_table: Tensor | None = None
         self._checked_batch = False
         self.reset()
 
@@ -206,15 +205,14 @@ class HDFlowPolicy(PreTrainedPolicy):
         key = self.config.success_key
         if key in batch:
             return batch[key].reshape(batch[ACTION].shape[0], -1)[:, 0].bool()
-        if "episode_index" not in batch or self.dataset_meta is None:
+        if "episode_index" not in batch or self._success_table is None:
             raise KeyError(
                 f"The batch has no success flag '{key}' (nor an episode_index to look it up in the training "
                 "dataset). HDFlow trains on episodes flagged as successful or failed: add that per-frame bool "
                 "feature to the dataset, or name yours with --policy.success_key=<feature>."
             )
-        if self._success_table is None:
-            self._success_table = episode_success_table(self.dataset_meta, key).to(batch[ACTION].device)
-        return self._success_table[batch["episode_index"].long().reshape(-1)]
+        device = batch[ACTION].device
+        return self._success_table.to(device)[batch["episode_index"].long().reshape(-1).to(device)]
 
     # ------------------------------------------------------------------ stage 2
     @staticmethod

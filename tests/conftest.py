@@ -49,7 +49,7 @@ def write_point_dataset(
     *,
     num_success: int = 6,
     num_failed: int = 4,
-    episode_length: int = 24,
+    episode_length: int | list[int] = 24,
     with_image: bool = False,
     with_success_key: bool = True,
     seed: int = 0,
@@ -72,12 +72,14 @@ def write_point_dataset(
     repo_id = f"local/{root.name}"
     ds = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(seed)
-    for episode in range(num_success + num_failed):
+    num_episodes = num_success + num_failed
+    lengths = [episode_length] * num_episodes if isinstance(episode_length, int) else list(episode_length)
+    for episode, length in zip(range(num_episodes), lengths, strict=True):
         success = episode < num_success
         pos = rng.uniform(-0.9, -0.3, size=2).astype(np.float32)
         vel = np.zeros(2, dtype=np.float32)
-        stall_at = int(rng.integers(episode_length // 4, episode_length // 2))
-        for t in range(episode_length):
+        stall_at = int(rng.integers(length // 4, length // 2 + 1))
+        for t in range(length):
             to_goal = GOAL - pos
             command = np.clip(to_goal * 0.35, -0.2, 0.2)
             if not success and t >= stall_at:
@@ -98,7 +100,7 @@ def write_point_dataset(
             pos = (pos + vel).astype(np.float32)
         ds.save_episode()
     ds.finalize()
-    return TinyDataset(repo_id, root, num_success + num_failed, num_failed, episode_length)
+    return TinyDataset(repo_id, root, num_episodes, num_failed, max(lengths))
 
 
 @pytest.fixture(scope="session")
