@@ -259,9 +259,9 @@ def test_idm_gradient_flows_into_world_model():
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in wm.decoder.parameters())
 
 
-@pytest.mark.parametrize("use_rssm", [True, False])
-def test_pad_mask_excludes_padded_steps(use_rssm):
-    wm = make_model(use_rssm=use_rssm).eval()
+@pytest.mark.parametrize(("use_rssm", "action_conditioned"), [(True, False), (True, True), (False, False)])
+def test_pad_mask_excludes_padded_steps(use_rssm, action_conditioned):
+    wm = make_model(use_rssm=use_rssm, action_conditioned=action_conditioned).eval()
     obs, actions, pad, goal, success = make_batch(batch=4, steps=6)
     pad[1, 3:] = True
     pad[2, 5:] = True
