@@ -80,16 +80,23 @@ class Attempt:
 
 @dataclass
 class Rollout:
-    """One expert episode. ``frames`` (LeRobot key -> (T, ...) array) only when recorded."""
+    """One expert episode of ``length`` steps.
+
+    ``phases[t]`` is the number of phases completed when observation ``t`` was taken (``t = 0 .. length``,
+    the last one after the final action). Only when recorded: ``frames`` (LeRobot key -> (length, ...)
+    array, one row per action, as written to the dataset) and ``final_observation`` (LeRobot key ->
+    array, the observation after the last action, which a dataset does not store).
+    """
 
     success: bool
     length: int
     phases_completed: int
     num_phases: int
     physics_failure: bool
-    phases_per_step: list[int]
+    phases: list[int]
     assembled_parts: object = None
     frames: dict[str, np.ndarray] | None = field(default=None, repr=False)
+    final_observation: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
 def attempt_seeds(seed: int, index: int) -> tuple[int, int]:
@@ -110,6 +117,11 @@ def _json_safe(value):
     return value
 
 
+def _lerobot_observation(obs: dict) -> dict[str, np.ndarray]:
+    # Copies: an env may reuse its image buffers from step to step.
+    return {lerobot_key(k): np.array(v, copy=True) for k, v in flat_observation(obs).items()}
+
+
 def rollout_expert(env, env_seed: int, failure_mode: str | None, expert_seed: int, record: bool) -> Rollout:
     """Run the scripted expert for one episode until the env terminates or truncates it."""
     from sim_envs.experts import make_expert
@@ -119,13 +131,13 @@ def rollout_expert(env, env_seed: int, failure_mode: str | None, expert_seed: in
     expert.reset()
     task = env.unwrapped.task_description
     columns: dict[str, list] = {}
-    phases = []
+    phases = [int(info["phases_completed"])]
     while True:
         action = np.asarray(expert.act(obs), dtype=np.float32)
         next_obs, reward, terminated, truncated, info = env.step(action)
         phases.append(int(info["phases_completed"]))
         if record:
-            frame = {lerobot_key(k): np.array(v, copy=True) for k, v in flat_observation(obs).items()}
+            frame = _lerobot_observation(obs)
             frame["action"] = action
             frame["next.reward"] = np.array([reward], dtype=np.float32)
             frame["next.done"] = np.array([terminated or truncated])
@@ -136,20 +148,22 @@ def rollout_expert(env, env_seed: int, failure_mode: str | None, expert_seed: in
         if terminated or truncated:
             break
     success = bool(info["is_success"])
-    frames = None
+    frames = final_observation = None
     if record:
         frames = {key: np.stack(values) for key, values in columns.items()}
-        frames[EPISODE_SUCCESS] = np.full((len(phases), 1), success)
+        frames[EPISODE_SUCCESS] = np.full((len(phases) - 1, 1), success)
         frames["task"] = task
+        final_observation = _lerobot_observation(obs)
     return Rollout(
         success=success,
-        length=len(phases),
+        length=len(phases) - 1,
         phases_completed=int(info["phases_completed"]),
         num_phases=int(info["num_phases"]),
         physics_failure=bool(info["physics_failure"]),
-        phases_per_step=phases,
+        phases=phases,
         assembled_parts=_json_safe(info.get("assembled_parts")),
         frames=frames,
+        final_observation=final_observation,
     )
 
 
@@ -162,8 +176,9 @@ def _init_worker(settings: EnvSettings) -> None:
     _worker_env = settings.make()
 
 
-def _run_attempt(attempt: Attempt) -> tuple[Attempt, Rollout]:
-    rollout = rollout_expert(_worker_env, attempt.env_seed, attempt.failure_mode, attempt.expert_seed, record=True)
+def run_attempt(attempt: Attempt, record: bool = True) -> tuple[Attempt, Rollout]:
+    """Run one attempt in this process's env (see :func:`run_in_workers`)."""
+    rollout = rollout_expert(_worker_env, attempt.env_seed, attempt.failure_mode, attempt.expert_seed, record)
     return attempt, rollout
 
 
@@ -287,14 +302,14 @@ def record(
     progress: bool = True,
 ) -> dict:
     """Record the dataset and return the recording summary (also saved as ``meta/sim_envs_recording.json``)."""
+    if successes < 0 or failures < 0 or successes + failures == 0:
+        raise ValueError(f"Need --successes >= 0 and --failures >= 0, not both 0 (got {successes}, {failures}).")
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
     from sim_envs.experts import FAILURE_MODES
 
-    if successes < 0 or failures < 0 or successes + failures == 0:
-        raise ValueError(f"Need --successes >= 0 and --failures >= 0, not both 0 (got {successes}, {failures}).")
     max_attempts = max_attempts if max_attempts is not None else max(100, 10 * (successes + failures))
     root = Path(root).resolve()
     _check_target(root, overwrite)
@@ -310,7 +325,7 @@ def record(
 
     datasets.disable_progress_bars()  # one "Map" bar per saved episode would drown ours
     scheduler = AttemptScheduler(seed, FAILURE_MODES)
-    map_fn, close_fn = run_in_workers(settings, _run_attempt, num_workers)
+    map_fn, close_fn = run_in_workers(settings, run_attempt, num_workers)
     kept = {True: 0, False: 0}
     quota = {True: successes, False: failures}
     episodes, discarded = [], []
@@ -330,7 +345,7 @@ def record(
             block = scheduler.block(successes - kept[True], failures - kept[False])
             for attempt, rollout in map_fn(block):
                 entry = {**asdict(attempt), **{k: v for k, v in asdict(rollout).items()
-                                               if k not in ("frames", "phases_per_step")}}
+                                               if k not in ("frames", "final_observation", "phases")}}
                 if kept[rollout.success] >= quota[rollout.success]:
                     discarded.append(entry)
                 else:
