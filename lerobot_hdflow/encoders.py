@@ -126,12 +126,15 @@ class Dinov2Encoder(nn.Module):
     Images in [0, 1] are resized to `image_size` (a multiple of the patch size; 224 is the resolution
     DINOv2 was trained at) and ImageNet-normalised, as the DINOv2 image processor does (it resizes
     and centre-crops; we resize the full frame so no part of the workspace is cropped away).
-    With `finetune=False` the backbone is frozen: no gradients, always in eval mode.
+    With `finetune=False` the backbone is frozen: no gradients, always in eval mode, and images go
+    through it in chunks of at most `frozen_chunk_size` (same result, bounded memory when a whole
+    episode is encoded at once).
     """
 
     def __init__(self, model_name_or_path: str = "facebook/dinov2-small", finetune: bool = False,
-                 image_size: int = 224):
+                 image_size: int = 224, frozen_chunk_size: int = 512):
         super().__init__()
+        self.frozen_chunk_size = frozen_chunk_size
         self.backbone = load_dinov2(model_name_or_path)
         patch = self.backbone.config.patch_size
         if image_size % patch != 0:
@@ -153,9 +156,14 @@ class Dinov2Encoder(nn.Module):
         return self
 
     def forward(self, images: Tensor) -> Tensor:
+        if self.finetune:
+            return self._embed(images)
+        with torch.no_grad():
+            return torch.cat([self._embed(chunk) for chunk in images.split(self.frozen_chunk_size)])
+
+    def _embed(self, images: Tensor) -> Tensor:
         pixels = (resize_images(images, self.image_size) - self.mean) / self.std
-        with torch.set_grad_enabled(self.finetune and torch.is_grad_enabled()):
-            tokens = self.backbone(pixel_values=pixels).last_hidden_state
+        tokens = self.backbone(pixel_values=pixels).last_hidden_state
         # Patch tokens are the last num_patches tokens (models with registers put those after CLS).
         cls, patches = tokens[:, 0], tokens[:, -self.num_patches:]
         return torch.cat([cls, patches.mean(dim=1)], dim=-1)

@@ -175,3 +175,10 @@ def test_inconsistent_batch_dims_rejected():
     obs["observation.state"] = torch.randn(2, 5)
     with pytest.raises(ValueError, match="batch dims"):
         enc(obs)
+
+
+def test_frozen_dinov2_chunking_gives_the_same_features(tiny_dinov2_path):
+    images = torch.rand(5, 3, 28, 28)
+    whole = Dinov2Encoder(tiny_dinov2_path, image_size=28, frozen_chunk_size=8)(images)
+    chunked = Dinov2Encoder(tiny_dinov2_path, image_size=28, frozen_chunk_size=2)(images)
+    torch.testing.assert_close(chunked, whole)
