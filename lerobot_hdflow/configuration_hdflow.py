@@ -328,13 +328,18 @@ class HDFlowConfig(PreTrainedConfig):
 
     # ----- LeRobot contract -----
     @property
-    def observation_delta_indices(self) -> list:
+    def observation_delta_indices(self) -> list | None:
         # A window of `sequence_length` frames for the RSSM, plus one far-future index that LeRobot clamps
-        # to the episode's final frame: the goal observation of stage 1's contrastive loss.
+        # to the episode's final frame: the goal observation of stage 1's contrastive loss. Stage 2 draws
+        # its batches from the static latent dataset, so a planner-only run loads single frames (cheap).
+        if self.training_stage == "planner":
+            return None
         return list(range(self.sequence_length)) + [self.goal_offset]
 
     @property
-    def action_delta_indices(self) -> list:
+    def action_delta_indices(self) -> list | None:
+        if self.training_stage == "planner":
+            return None
         return list(range(self.sequence_length))
 
     @property
@@ -379,6 +384,13 @@ class HDFlowConfig(PreTrainedConfig):
         if action is None or len(action.shape) != 1:
             shape = None if action is None else tuple(action.shape)
             raise ValueError(f"HDFlow needs a vector `action` output feature, got {shape}.")
+        goal_targets = set(self.goal_features.values())
+        if goal_targets and goal_targets != set(features):
+            missing = sorted(self.goal_key_prefix + k.removeprefix("observation.") for k in set(features) - goal_targets)
+            raise ValueError(
+                f"Goal observations must cover every observation feature (the goal is encoded like an "
+                f"observation); missing {missing}."
+            )
         for goal_key, target in self.goal_features.items():
             if target not in features:
                 raise ValueError(

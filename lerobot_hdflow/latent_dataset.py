@@ -37,6 +37,8 @@ from torch import Tensor
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
 
+from .processor_hdflow import goal_aliased_stats
+
 logger = logging.getLogger(__name__)
 
 # Frames read per dataset access: one video decode call per camera for this many frames.
@@ -48,7 +50,7 @@ def make_observation_normalizer(config, dataset_stats) -> PolicyProcessorPipelin
     step = NormalizerProcessorStep(
         features={**config.input_features, **config.output_features},
         norm_map=config.normalization_mapping,
-        stats=dataset_stats,
+        stats=goal_aliased_stats(config, dataset_stats),
     )
     return PolicyProcessorPipeline(steps=[step], name="hdflow_latent_normalizer")
 

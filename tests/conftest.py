@@ -52,6 +52,7 @@ def write_point_dataset(
     episode_length: int | list[int] = 24,
     with_image: bool = False,
     with_success_key: bool = True,
+    with_goal_keys: bool = False,
     seed: int = 0,
 ) -> TinyDataset:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -61,6 +62,9 @@ def write_point_dataset(
         "observation.environment_state": {"dtype": "float32", "shape": (2,), "names": ["gx", "gy"]},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": [f"a{i}" for i in range(ACTION_DIM)]},
     }
+    if with_goal_keys:  # a goal observation per frame: the state of the point resting at the goal
+        features["observation.goal.state"] = {"dtype": "float32", "shape": (4,), "names": ["x", "y", "vx", "vy"]}
+        features["observation.goal.environment_state"] = {"dtype": "float32", "shape": (2,), "names": ["gx", "gy"]}
     if with_success_key:
         features["episode_success"] = {"dtype": "bool", "shape": (1,), "names": None}
     if with_image:
@@ -91,6 +95,9 @@ def write_point_dataset(
                 "action": action,
                 "task": TASK,
             }
+            if with_goal_keys:
+                frame["observation.goal.state"] = np.array([*GOAL, 0.0, 0.0], dtype=np.float32)
+                frame["observation.goal.environment_state"] = GOAL.copy()
             if with_success_key:
                 frame["episode_success"] = np.array([success], dtype=bool)
             if with_image:
