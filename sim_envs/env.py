@@ -103,6 +103,7 @@ class FrankaAssemblyEnv(gym.Env):
         self.arm = PandaArm(self.model, self.data)
         self.assembly.bind(self.model, self.data)
         self.n_substeps = round(1.0 / (CONTROL_HZ * PHYSICS_TIMESTEP))
+        self._substep_fractions = (np.arange(1, self.n_substeps + 1) / self.n_substeps)[:, None]
         self._renderer: mujoco.Renderer | None = None
         self._depth_renderer: mujoco.Renderer | None = None
 
@@ -213,11 +214,13 @@ class FrankaAssemblyEnv(gym.Env):
             self._target_rel_quat = rel / np.linalg.norm(rel)
 
         q_goal = arm.solve_ik(self._target_pos, quat_mul(self._target_rel_quat, NEUTRAL_QUAT))
-        q_start = d.ctrl[arm.arm_ctrl].copy()
+        q_start = d.ctrl[arm.arm_ctrl]
+        # Interpolated setpoints: a once-per-step jump makes grasped parts slip.
+        setpoints = q_start + self._substep_fractions * (q_goal - q_start)
         d.ctrl[arm.gripper_ctrl] = 0.5 * (1.0 - a[7])
-        for i in range(1, self.n_substeps + 1):
-            # Interpolated setpoints: a once-per-step jump makes grasped parts slip.
-            d.ctrl[arm.arm_ctrl] = q_start + (i / self.n_substeps) * (q_goal - q_start)
+        ctrl = arm.arm_ctrl_slice
+        for q in setpoints:
+            d.ctrl[ctrl] = q
             mujoco.mj_step(m, d)
 
     # ----- progress -------------------------------------------------------------------------------
@@ -230,12 +233,12 @@ class FrankaAssemblyEnv(gym.Env):
         d = self.data
         if any(d.warning[w].number > 0 for w in _BAD_PHYSICS_WARNINGS):
             return True
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             return True
         pos = d.xpos[self.assembly.part_bodies]
-        if np.any(np.abs(pos[:, :2]) > PART_BOUNDS[:2]) or np.any(pos[:, 2] > PART_BOUNDS[2]) or np.any(pos[:, 2] < -0.1):
+        if (np.abs(pos) > PART_BOUNDS).any() or (pos[:, 2] < -0.1).any():
             return True
-        return bool(np.any(self.assembly.part_speeds() > MAX_PART_SPEED))
+        return bool((self.assembly.part_speeds() > MAX_PART_SPEED).any())
 
     def _info(self) -> dict:
         parts = self.assembly.assembled_parts() if not self._physics_failure else dict.fromkeys(self.assembly.part_names, False)

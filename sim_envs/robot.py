@@ -24,7 +24,7 @@ EE_SITE = "tcp"
 NEUTRAL_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
 MAX_GRIPPER_WIDTH = 0.08
 
-PHYSICS_TIMESTEP = 0.004
+PHYSICS_TIMESTEP = 0.005
 CONTROL_HZ = 10
 
 _SCENE_TEMPLATE = """
@@ -128,6 +128,9 @@ class PandaArm:
         self.arm_dof = np.array([model.jnt_dofadr[model.joint(j).id] for j in ARM_JOINTS])
         self.finger_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in FINGER_JOINTS])
         self.arm_ctrl = np.array([model.actuator(f"{j}_servo").id for j in ARM_JOINTS])
+        # the servos are declared consecutively in panda.xml: a slice writes ctrl faster than an index array
+        assert (np.diff(self.arm_ctrl) == 1).all()
+        self.arm_ctrl_slice = slice(int(self.arm_ctrl[0]), int(self.arm_ctrl[-1]) + 1)
         self.gripper_ctrl = model.actuator("panda_hand_actuator").id
         self.site = model.site(EE_SITE).id
         self.hand_body = model.body("panda_hand").id
@@ -162,7 +165,7 @@ class PandaArm:
         return float(self.data.qpos[self.finger_qpos].sum())
 
     def solve_ik(
-        self, target_pos: np.ndarray, target_quat: np.ndarray, iterations: int = 3, damping: float = 0.03
+        self, target_pos: np.ndarray, target_quat: np.ndarray, iterations: int = 2, damping: float = 0.03
     ) -> np.ndarray:
         """Joint angles that bring the TCP to (target_pos, target_quat), from the current configuration.
 

@@ -224,7 +224,9 @@ class OneLegExpert(Expert):
     def _state_insert(self) -> Goal:
         thread = self.task.threads[0]
         floor = self._top()[0][2] + TOP_HALF_THICKNESS - thread.floor_depth
-        g = Goal(self._leg_aligned_goal(floor - 0.002), 0.0, self._gripper_while_carrying(), 0.003)
+        goal = self._leg_aligned_goal(floor - 0.002)
+        goal[2] = max(goal[2], self.tcp_pos()[2] - 0.004)  # press gently: never command far below the TCP
+        g = Goal(goal, 0.0, self._gripper_while_carrying(), 0.003)
         if self.task.engaged_thread is not None:
             self.hold = None
             self._go("screw_open")

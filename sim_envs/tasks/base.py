@@ -90,7 +90,8 @@ class AssemblyTask(ABC):
         return poses
 
     def part_speeds(self) -> np.ndarray:
-        return np.array([np.linalg.norm(self.data.qvel[a : a + 3]) for a in self.part_dof])
+        lin = self.data.qvel[self.part_dof[:, None] + np.arange(3)]
+        return np.sqrt((lin**2).sum(axis=1))
 
     def contacting(self, geoms_a: set[int], geoms_b: set[int]) -> bool:
         d = self.data

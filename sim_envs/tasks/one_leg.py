@@ -97,7 +97,9 @@ class OneLegTask(AssemblyTask):
         )
         followers = "\n".join(t.mjcf_body() for t in self.threads)
         equalities = "\n".join(t.mjcf_equality() for t in self.threads)
-        wall = 'type="box" material="fixture_mat" contype="1" conaffinity="3" friction="0.3 0.005 0.0001"'
+        # Collision bits: 1 parts and table, 2 robot, 4 fixture vs the tabletop's outline box (so the
+        # fixture touches one box instead of every slab box: far fewer contacts), 8 fixture vs the leg.
+        wall = 'type="box" material="fixture_mat" contype="12" conaffinity="6" friction="0.3 0.005 0.0001"'
         back_len = (FIXTURE_LEFT_Y - FIXTURE_RIGHT_Y) / 2 + 2 * WALL_HALF_THICKNESS
         return f"""
 <mujoco>
@@ -119,11 +121,12 @@ class OneLegTask(AssemblyTask):
       <freejoint name="square_table_top_free"/>
       <inertial pos="0 0 0" mass="0.25" diaginertia="5.4e-4 5.4e-4 1.07e-3"/>
       {boxes}
+      <geom name="tabletop_outline" type="box" size="{TOP_HALF} {TOP_HALF} {TOP_HALF_THICKNESS}" contype="4" conaffinity="4" group="3" rgba="0 0 0 0" mass="0"/>
       {followers}
     </body>
     <body name="square_table_leg" pos="{LEG_NOMINAL[0]} {LEG_NOMINAL[1]} {LEG_HALF_LENGTH}" childclass="furniture">
       <freejoint name="square_table_leg_free"/>
-      <geom name="leg" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}" mass="0.05" material="leg_mat" friction="1.0 0.01 0.001"/>
+      <geom name="leg" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}" mass="0.05" material="leg_mat" friction="1.0 0.01 0.001" contype="9" conaffinity="11"/>
     </body>
   </worldbody>
   <equality>
@@ -179,10 +182,13 @@ class OneLegTask(AssemblyTask):
             t.reset()
 
     def update(self) -> None:
-        if not any(t.engaged for t in self.threads):
-            for t in self.threads:
-                if t.try_engage():
-                    break
+        if any(t.engaged for t in self.threads):
+            return
+        d = self.data
+        bottom = d.xpos[self.leg_body] - LEG_HALF_LENGTH * body_axis(d, self.leg_body)
+        # only the hole nearest the leg's bottom can engage
+        nearest = min(self.threads, key=lambda t: float(((d.xpos[t.follower_body][:2] - bottom[:2]) ** 2).sum()))
+        nearest.try_engage()
 
     # ----- progress and success -------------------------------------------------------------------
     @property
