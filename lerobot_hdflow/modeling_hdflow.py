@@ -361,20 +361,25 @@ class HDFlowPolicy(PreTrainedPolicy):
         if self._goal is None:
             self._goal = self._goal_latent(batch, latent.shape[0])
 
-    @torch.no_grad()
+    @staticmethod
+    def _outside_inference_mode(batch: Mapping) -> dict:
+        """lerobot-eval calls the policy under torch.inference_mode(), but energy guidance needs autograd:
+        the MPC step runs with inference mode off, on ordinary copies of the batch's inference tensors."""
+        return {k: v.clone() if isinstance(v, Tensor) and v.is_inference() else v for k, v in batch.items()}
+
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One MPC step: filter, replan where needed, a_t = IDM(z_t, planned z_{t+1}) (B, action_dim)."""
-        self._start_step(batch)
-        replan = self._rows_to_replan()
-        if bool(replan.any()):
-            self._plan(torch.nonzero(replan).squeeze(1))
-        z_now, z_next = self._idm_inputs(self._steps_done)
-        action = self.world_model.inverse_dynamics(z_now, z_next)
-        self._steps_done += 1
-        self._prev_action = action
-        return action
+        with torch.inference_mode(False), torch.no_grad():
+            self._start_step(self._outside_inference_mode(batch))
+            replan = self._rows_to_replan()
+            if bool(replan.any()):
+                self._plan(torch.nonzero(replan).squeeze(1))
+            z_now, z_next = self._idm_inputs(self._steps_done)
+            action = self.world_model.inverse_dynamics(z_now, z_next)
+            self._steps_done += 1
+            self._prev_action = action
+            return action
 
-    @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Filter the observation, plan from it and return the whole segment's actions (B, H, action_dim).
 
@@ -382,13 +387,14 @@ class HDFlowPolicy(PreTrainedPolicy):
         maps planned latent i-1 (the current latent for i = 0) to planned latent i. The policy assumes the
         whole chunk is executed before the next call.
         """
-        self._start_step(batch)
-        self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
-        previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
-        actions = self.world_model.inverse_dynamics(previous, self._segment)
-        self._steps_done[:] = self._segment.shape[1]
-        self._prev_action = actions[:, -1]
-        return actions
+        with torch.inference_mode(False), torch.no_grad():
+            self._start_step(self._outside_inference_mode(batch))
+            self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
+            previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
+            actions = self.world_model.inverse_dynamics(previous, self._segment)
+            self._steps_done[:] = self._segment.shape[1]
+            self._prev_action = actions[:, -1]
+            return actions
 
     # ------------------------------------------------------------------ Hub
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None

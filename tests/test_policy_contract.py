@@ -189,6 +189,18 @@ def test_select_action_returns_one_action_per_env_and_keeps_the_observation(poin
     assert policy._filter_state is None and policy._segment is None
 
 
+def test_select_action_works_under_inference_mode(point_dataset, trained):
+    """lerobot-eval calls select_action inside torch.inference_mode(); energy guidance needs autograd."""
+    policy, pre, _, _ = trained
+    assert policy.energy_model is not None
+    policy.reset()
+    with torch.inference_mode():
+        obs = pre(observation(point_dataset, batch_size=2))
+        action = policy.select_action(obs)
+        chunk = policy.predict_action_chunk(obs)
+    assert action.shape == (2, ACTION_DIM) and chunk.shape == (2, policy.config.subgoal_interval, ACTION_DIM)
+
+
 def test_replans_every_subgoal_interval(point_dataset, trained, monkeypatch):
     policy, pre, _, _ = trained
     policy.reset()
