@@ -142,3 +142,61 @@ def test_lerobot_make_env_async_after_plugin_discovery():
         assert truncated.all()  # episode_length=5 -> TimeLimit
     finally:
         vec.close()
+
+
+def _tiny_act_checkpoint(path):
+    """A random state-only ACT policy saved like a lerobot-train checkpoint: a stand-in for any policy."""
+    import torch
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    env_cfg = FrankaAssemblyEnvConfig(task="one_leg", obs_type="state")
+    shapes = {"observation.state": 14, "observation.environment_state": env_cfg.features["environment_state"].shape[0]}
+    cfg = ACTConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (14,)),
+                        "observation.environment_state": PolicyFeature(
+                            FeatureType.ENV, (shapes["observation.environment_state"],))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (8,))},
+        device="cpu", chunk_size=5, n_action_steps=5, dim_model=16, dim_feedforward=32, n_heads=2,
+        n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, push_to_hub=False,
+    )
+    torch.manual_seed(0)
+    policy = ACTPolicy(cfg)
+    stats = {key: {"mean": torch.zeros(n), "std": torch.ones(n), "min": -torch.ones(n), "max": torch.ones(n)}
+             for key, n in {**shapes, "action": 8}.items()}
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(path)
+
+
+@pytest.mark.slow
+def test_lerobot_eval_cli_with_async_envs(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import av
+
+    ckpt = tmp_path / "ckpt"
+    _tiny_act_checkpoint(ckpt)
+    out = tmp_path / "eval"
+    cmd = [str(Path(sys.executable).with_name("lerobot-eval")), f"--policy.path={ckpt}", "--policy.device=cpu",
+           "--env.type=franka_assembly", "--env.task=one_leg", "--env.randomness=low", "--env.obs_type=state",
+           "--env.episode_length=6", "--env.image_size=64", "--eval.n_episodes=2", "--eval.batch_size=2",
+           f"--output_dir={out}"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=500)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
+    assert len(info["per_task"][0]["metrics"]["successes"]) == 2
+    videos = info["overall"]["video_paths"]
+    assert len(videos) == 2
+    with av.open(videos[0]) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert frames[0].shape == (64, 64, 3)  # env.render(): the front camera
+    assert len(frames) >= 6  # one frame per step (LeRobot trims the frames after done)
