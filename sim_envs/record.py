@@ -249,6 +249,10 @@ def dataset_features(env) -> dict:
                 "shape": tuple(space.shape),
                 "names": ["height", "width", "channels"],
             }
+            if space.dtype != np.uint8:
+                # Depth (float32 metres): LeRobot encodes it as a 12-bit depth video and decodes it
+                # (by default) in millimetres, shape (1, H, W).
+                features[lerobot_key(key)]["info"] = {"is_depth_map": True}
         else:
             features[lerobot_key(key)] = {"dtype": "float32", "shape": tuple(space.shape), "names": names}
     features["action"] = {"dtype": "float32", "shape": tuple(env.action_space.shape), "names": ACTION_NAMES}

@@ -176,3 +176,21 @@ def test_pixels_recording_writes_videos(tmp_path):
     assert item["observation.images.wrist"].shape == (3, 32, 32)
     assert item["observation.state"].shape == (14,)
     assert not item[EPISODE_SUCCESS]
+
+
+def test_depth_cameras_are_depth_videos(tmp_path):
+    settings = EnvSettings("one_leg", "low", "pixels", image_size=32, use_depth=True, max_episode_steps=3)
+    env = settings.make()
+    try:
+        env.reset(seed=0)
+        expected_mm = 1000.0 * env.unwrapped._observation()["pixels"]["front_depth"][..., 0]
+    finally:
+        env.close()
+    record(settings, successes=0, failures=1, root=tmp_path / "ds", repo_id="local/test", progress=False)
+    ds = LeRobotDataset("local/test", root=tmp_path / "ds")
+    assert set(ds.meta.depth_keys) == {"observation.images.front_depth", "observation.images.wrist_depth"}
+    depth = ds[0]["observation.images.front_depth"].numpy()
+    assert depth.shape == (1, 32, 32)
+    # 12-bit log quantisation: a few mm of error at table distances (a few edge pixels are off by more).
+    close = np.abs(depth[0] - expected_mm) <= 5.0 + 0.02 * expected_mm
+    assert close.mean() > 0.98
