@@ -1,0 +1,55 @@
+"""Shared bits of the sim_envs benchmarks: which machine a number comes from, and the results file."""
+
+import datetime
+import os
+import platform
+import shlex
+import sys
+from pathlib import Path
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict:
+    import mujoco
+
+    return {
+        "uname": " ".join(platform.uname()),
+        "cpu": cpu_model(),
+        "nproc": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "python": platform.python_version(),
+        "mujoco": mujoco.__version__,
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
+    }
+
+
+def command_line() -> str:
+    return " ".join(shlex.quote(a) for a in [Path(sys.executable).name, *sys.argv])
+
+
+def now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def header(title: str, info: dict, command: str, date: str) -> str:
+    """Markdown header naming the command, the machine and the date of a result."""
+    load = ", ".join(f"{x:.1f}" for x in info["load_average"])
+    return (
+        f"# {title}\n\n"
+        f"- command: `{command}`\n"
+        f"- date: {date}\n"
+        f"- machine: `{info['uname']}`; CPU {info['cpu']}, nproc {info['nproc']}; load average at start {load} "
+        "(the machine is shared: a high load slows every number here)\n"
+        f"- python {info['python']}, mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
+    )
