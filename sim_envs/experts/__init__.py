@@ -1,9 +1,10 @@
 """Scripted experts: `make_expert(env, failure_mode=None, seed=None)` for the env's task."""
 
 from sim_envs.experts.base import FAILURE_MODES, Expert
+from sim_envs.experts.lamp import LampExpert
 from sim_envs.experts.one_leg import OneLegExpert
 
-EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert}
+EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert, "lamp": LampExpert}
 
 
 def make_expert(env, failure_mode: str | None = None, seed: int | None = None) -> Expert:

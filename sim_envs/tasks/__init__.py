@@ -1,9 +1,10 @@
 """Assembly task registry: task name -> AssemblyTask subclass."""
 
 from sim_envs.tasks.base import AssemblyTask
+from sim_envs.tasks.lamp import LampTask
 from sim_envs.tasks.one_leg import OneLegTask
 
-TASKS: dict[str, type[AssemblyTask]] = {OneLegTask.name: OneLegTask}
+TASKS: dict[str, type[AssemblyTask]] = {OneLegTask.name: OneLegTask, LampTask.name: LampTask}
 
 
 def make_task(name: str) -> AssemblyTask:

@@ -1,0 +1,149 @@
+"""The lamp task (sim_envs.tasks.lamp) and its scripted expert (sim_envs.experts.lamp).
+
+Episodes are expensive (~370 control steps each), so one successful low-randomness episode is run
+once per module and shared by the phase, success and thread tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_envs.env import FrankaAssemblyEnv
+from sim_envs.experts import make_expert
+from sim_envs.tasks.lamp import (
+    BASE_NOMINAL,
+    BULB_NOMINAL,
+    HOOD_NOMINAL,
+    LampTask,
+)
+
+# The expert state in which each phase (in order) is expected to be completed.
+PHASE_STATES = (
+    {"px_push", "py_push", "px_retreat", "py_retreat"},
+    {"bulb_lift"},
+    {"bulb_insert"},
+    {"screw_turn"},
+    {"hood_lift"},
+    {"hood_lower", "hood_release"},
+    {"hood_release"},
+)
+
+
+def run_episode(env, expert, seed, steps=None):
+    """Run until the episode ends; returns (final info, [(step, expert state, phases_completed)])."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    trace = []
+    for k in range(steps or env._max_episode_steps):
+        state = expert.state
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        trace.append((k, state, info["phases_completed"]))
+        if terminated or truncated:
+            break
+    return info, trace
+
+
+@pytest.fixture(scope="module")
+def solved_low():
+    env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None)
+    expert = make_expert(env, seed=0)
+    info, trace = run_episode(env, expert, seed=0)
+    return env, expert, info, trace
+
+
+def test_lamp_registered_with_its_contract():
+    env = FrankaAssemblyEnv(task="lamp", render_mode=None)
+    obs, info = env.reset(seed=0)
+    assert env.task == "lamp" and "bulb" in env.task_description
+    assert env._max_episode_steps == 1100
+    assert info["num_phases"] == 7 and info["phases_completed"] == 0
+    assert set(info["assembled_parts"]) == {"lamp_base", "lamp_bulb", "lamp_hood"}
+    assert obs["environment_state"].shape == (21,)
+
+
+def test_layout_is_seeded_and_follows_the_randomness_level():
+    def layout(level, seed):
+        env = FrankaAssemblyEnv(task="lamp", randomness=level, render_mode=None)
+        env.reset(seed=seed)
+        return env.assembly.part_poses()[:, :2].copy()
+
+    assert np.array_equal(layout("med", 3), layout("med", 3))
+    assert not np.allclose(layout("med", 3), layout("med", 4))
+    nominal = np.stack([BASE_NOMINAL, BULB_NOMINAL, HOOD_NOMINAL])
+    for seed in range(3):
+        assert np.all(np.abs(layout("low", seed) - nominal) < 0.0155)
+        assert np.all(np.abs(layout("med", seed) - nominal) < 0.0505)
+    task = LampTask()
+    for seed in range(20):
+        base, bulb, hood = task.sample_layout(np.random.default_rng(seed), "high")
+        assert 0.38 <= base[0] <= 0.52 and 0.02 <= base[1] <= 0.14
+        assert all(p[1] < -0.14 or p[1] > 0.30 for p in (bulb, hood))  # outside the push corridor
+        assert np.linalg.norm(bulb - hood) > 0.17
+
+
+def test_phases_are_detected_in_order_while_the_expert_runs(solved_low):
+    _, _, info, trace = solved_low
+    assert info["phases_completed"] == 7
+    phases = [p for _, _, p in trace]
+    assert all(b - a in (0, 1) for a, b in zip(phases, phases[1:]))  # one phase at a time, never back
+    for phase, states in enumerate(PHASE_STATES):
+        step, state, _ = next(t for t in trace if t[2] > phase)
+        assert state in states, f"phase {phase} completed at step {step} in expert state {state!r}"
+
+
+def test_expert_solves_low(solved_low):
+    _, _, info, trace = solved_low
+    assert info["is_success"] and all(info["assembled_parts"].values())
+    assert not info["physics_failure"]
+    assert len(trace) < 1100
+
+
+@pytest.mark.parametrize("level,seed", [("med", 1), ("high", 2)])
+def test_expert_solves_med_and_high(level, seed):
+    env = FrankaAssemblyEnv(task="lamp", randomness=level, render_mode=None)
+    info, _ = run_episode(env, make_expert(env, seed=seed), seed=seed)
+    assert info["is_success"], info
+
+
+def test_assembly_holds_after_release(solved_low):
+    """After the release the bulb stays screwed in and the hood on the base, also when the bulb is tugged."""
+    env, expert, info, _ = solved_low
+    assert info["is_success"]
+    task = env.assembly
+    obs = None
+    for _ in range(20):  # the expert retreats upwards, away from the lamp
+        obs, _, _, _, info = env.step(expert.act(obs))
+    assert expert.state == "retreat" and all(info["assembled_parts"].values())
+    assert task.thread.engaged and task.released()
+    # Tug the bulb up with its own weight for a second: the thread holds it and it springs back.
+    env.data.xfrc_applied[task.bulb_body, 2] = 0.5
+    for _ in range(10):
+        obs, _, _, _, info = env.step(expert.act(obs))
+    assert task.thread.engaged and task.thread.descent > task.thread.travel - 0.002
+    env.data.xfrc_applied[task.bulb_body, 2] = 0.0
+    for _ in range(10):
+        obs, _, _, _, info = env.step(expert.act(obs))
+    assert all(info["assembled_parts"].values())
+
+
+def _seed_where(env, failure_mode, part):
+    """An expert seed whose failure hits `part` (the expert draws the faulty part from its seed)."""
+    for seed in range(50):
+        expert = make_expert(env, failure_mode=failure_mode, seed=seed)
+        expert.reset()
+        if expert.faulty_part == part:
+            return make_expert(env, failure_mode=failure_mode, seed=seed)
+    raise AssertionError(f"no seed below 50 makes {failure_mode} hit the {part}")
+
+
+@pytest.mark.parametrize("failure_mode,phases_reached", [("missed_grasp", 1), ("dropped_grasp", 2)])
+def test_failure_modes_really_fail(failure_mode, phases_reached):
+    """A missed or dropped bulb never gets into the socket; the expert finishes without noticing."""
+    env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None, max_episode_steps=600)
+    expert = _seed_where(env, failure_mode, "bulb")
+    info, trace = run_episode(env, expert, seed=0)
+    assert not info["is_success"]
+    assert info["phases_completed"] == phases_reached  # base pushed (and bulb lifted), never inserted
+    assert not env.assembly.thread.engaged and not info["assembled_parts"]["lamp_bulb"]
+    assert trace[-1][1] in ("retreat", "stopped")  # the expert had finished: more time would not help
