@@ -104,7 +104,7 @@ def test_config_features_pixels():
         ({"obs_type": "rgb"}, "--env.obs_type='rgb' is not valid. Valid values: state, pixels, pixels_state"),
         ({"fps": 30}, "--env.fps=30 does not match"),
         ({"episode_length": 0}, "--env.episode_length must be positive"),
-        ({"obs_type": "pixels", "use_depth": True}, "--env.use_depth=true is not supported"),
+        ({"obs_type": "state", "use_depth": True}, "--env.use_depth=true needs cameras"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -140,6 +140,33 @@ def test_lerobot_make_env_async_after_plugin_discovery():
             obs, reward, terminated, truncated, info = vec.step(np.stack([HOLD_ACTION, HOLD_ACTION]))
             assert "is_success" in info
         assert truncated.all()  # episode_length=5 -> TimeLimit
+    finally:
+        vec.close()
+
+
+def test_lerobot_make_env_with_depth_matches_policy_features():
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+
+    cfg = FrankaAssemblyEnvConfig(task="one_leg", obs_type="pixels", image_size=32, use_depth=True,
+                                  episode_length=3)
+    expected = {key: ft.shape for key, ft in env_to_policy_features(cfg).items() if key != "action"}
+    assert expected == {
+        "observation.images.front": (3, 32, 32),
+        "observation.images.wrist": (3, 32, 32),
+        "observation.images.front_depth": (1, 32, 32),
+        "observation.images.wrist_depth": (1, 32, 32),
+    }
+    env_pre, _ = make_env_pre_post_processors(cfg, policy_cfg=None)
+    vec = make_env(cfg, n_envs=2, use_async_envs=True)["franka_assembly"][0]
+    try:
+        assert isinstance(vec, gym.vector.AsyncVectorEnv)
+        obs, _ = vec.reset(seed=[0, 1])
+        batch = env_pre(preprocess_observation(obs))
+        assert {key: tuple(v.shape[1:]) for key, v in batch.items() if key.startswith("observation.")} == expected
+        depth = batch["observation.images.front_depth"]
+        # Millimetres, as LeRobotDataset decodes the recorder's depth videos; the table is within 2 m.
+        assert depth.dtype.is_floating_point and 100 < float(depth.median()) < 2000
     finally:
         vec.close()
 
