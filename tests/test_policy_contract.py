@@ -243,3 +243,44 @@ def test_model_card_describes_hdflow(trained):
     card = trained[0].generate_model_card("local/point", "hdflow", None, None)
     text = str(card)
     assert "HDFlow" in text and "rectified" in text.lower() and "--policy.path" in text
+
+
+@pytest.mark.parametrize(("option", "value"), [("subgoal_reached_distance", 1e6), ("plan_drift_distance", 1e-9)])
+def test_replanning_triggers_replan_at_every_step(point_dataset, trained, monkeypatch, option, value):
+    """A subgoal counts as reached (huge tolerance) / the plan as drifted (zero tolerance) at every step."""
+    policy, pre, _, _ = trained
+    monkeypatch.setattr(policy.config, option, value)
+    policy.reset()
+    calls = []
+    original = policy._plan
+    monkeypatch.setattr(policy, "_plan", lambda rows: (calls.append(rows.tolist()), original(rows)))
+    obs = pre(observation(point_dataset))
+    for _ in range(3):
+        policy.select_action(obs)
+    assert calls == [[0]] * 3
+
+
+def test_open_loop_idm_uses_the_planned_latents(point_dataset, trained, monkeypatch):
+    policy, pre, _, _ = trained
+    monkeypatch.setattr(policy.config, "idm_current_latent", "planned")
+    policy.reset()
+    obs = pre(observation(point_dataset))
+    first = policy.select_action(obs)
+    torch.testing.assert_close(first, policy.world_model.inverse_dynamics(policy._plan_start, policy._segment[:, 0]))
+    second = policy.select_action(obs)
+    torch.testing.assert_close(second, policy.world_model.inverse_dynamics(policy._segment[:, 0], policy._segment[:, 1]))
+
+
+@pytest.mark.parametrize("variant", ["hd", "hf", "fd"])
+def test_ablation_variants_train_and_act(point_dataset, variant):
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(point_dataset, variant=variant)
+    logs = train_steps(policy, pre, training_batches(point_dataset, policy.config), 5)
+    assert logs[-1]["stage"] == 2.0 and math.isfinite(logs[-1]["loss"])
+    assert (policy.high_level is None) == (variant == "fd")
+    # Energy guidance and manifold projection act on a DDPM high level: on for hd, off for hf and fd.
+    assert (policy.energy_model is not None) == (policy.projector is not None) == (variant == "hd")
+    policy.eval()
+    obs = pre(observation(point_dataset, batch_size=2))
+    assert policy.select_action(obs).shape == (2, ACTION_DIM)
+    assert policy._segment.shape[1] == policy.config.subgoal_interval
