@@ -1,7 +1,7 @@
 """Scripted expert for lamp: push the base into the corner, screw in the bulb, put the hood over it.
 
-States: push the round base +x against the back wall, then -y against the right wall (each push aims
-through the base's centre every step); grasp the bulb top-down by its glass, carry it at a safe
+States: push the round base +x against the back wall, -y against the right wall, then diagonally
+into the corner (each push aims through the base's centre every step); grasp the bulb top-down by its glass, carry it at a safe
 height over the socket, lower it until the thread engages, then screw: open, turn the hand back,
 regrasp, turn clockwise while descending along the planned helix (pitch / 2pi per radian), until
 the bulb is seated; release. Then grasp the hood by its knob, carry it high over the base, lower
@@ -54,10 +54,11 @@ class LampExpert(Expert):
         self.tries = {"push": 0, "bulb": 0, "insert": 0, "hood": 0, "place": 0, "turn": 0}
         self.hold = None
         self.grip_offset: dict[str, np.ndarray] = {}
+        self.dropped = False
         self.last_gripper = CLOSE
         fm, rng = self.failure_mode, self.rng
         # Which part a grasp/alignment fault hits.
-        self.faulty_part = rng.choice(["bulb", "hood"]) if fm in ("missed_grasp", "dropped_grasp", "misalignment") else None
+        self.faulty_part = str(rng.choice(["bulb", "hood"])) if fm in ("missed_grasp", "dropped_grasp", "misalignment") else None
         self.stop_at = (
             rng.choice(["bulb_lift", "bulb_insert", "screw_turn", "hood_carry", "hood_lower"]) if fm == "early_stop" else None
         )
@@ -116,9 +117,11 @@ class LampExpert(Expert):
         return np.array([goal_xy[0], goal_xy[1], goal_z]) + self.grip_offset[part]
 
     def _gripper_while_carrying(self, part: str) -> float:
-        if self.drop_step is not None and self.faulty_part == part and self.t >= self.drop_step:
-            return OPEN
-        return CLOSE
+        """Closed, except that a dropped_grasp fault opens the hand on its part and keeps it open."""
+        if self.drop_step is None or part != self.faulty_part:
+            return CLOSE
+        self.dropped = self.dropped or self.t >= self.drop_step
+        return OPEN if self.dropped else CLOSE
 
     # ----- push the base into the corner ------------------------------------------------------------
     def _push_start(self, push: str, z: float) -> np.ndarray:
