@@ -47,7 +47,7 @@ def main():
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    frames = sum(e["length"] for e in summary["episodes"])
+    frames = sum(e["steps"] for e in summary["episodes"])
     result = {
         "settings": {**vars(args), "keep": str(args.keep) if args.keep else None},
         "wall_s": wall,
@@ -56,8 +56,8 @@ def main():
         "frames": frames,
         "frames_per_s": frames / wall,
         "dataset_mb": size_mb,
-        "mean_success_length": sum(e["length"] for e in summary["episodes"] if e["success"]) / max(1, args.successes),
-        "mean_failure_length": sum(e["length"] for e in summary["episodes"] if not e["success"]) / max(1, args.failures),
+        "mean_success_length": sum(e["steps"] for e in summary["episodes"] if e["success"]) / max(1, args.successes),
+        "mean_failure_length": sum(e["steps"] for e in summary["episodes"] if not e["success"]) / max(1, args.failures),
     }
     text = header("Recording time", info, command, date)
     text += (

@@ -40,15 +40,7 @@ def evaluate(
         bar = tqdm(map_fn(attempts), total=episodes, desc=f"Expert on {settings.task}/{settings.randomness}",
                    unit="ep", disable=not progress)
         for attempt, rollout in bar:
-            results.append({
-                "seed": attempt.env_seed,
-                "success": rollout.success,
-                "phases_completed": rollout.phases_completed,
-                "num_phases": rollout.num_phases,
-                "steps": rollout.length,
-                "physics_failure": rollout.physics_failure,
-                "assembled_parts": rollout.assembled_parts,
-            })
+            results.append({"seed": attempt.env_seed, **rollout.outcome()})
             bar.set_postfix(success_rate=f"{np.mean([r['success'] for r in results]):.0%}")
     finally:
         close_fn()

@@ -22,6 +22,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import shlex
 import shutil
 import sys
 from collections import deque
@@ -97,6 +98,17 @@ class Rollout:
     assembled_parts: object = None
     frames: dict[str, np.ndarray] | None = field(default=None, repr=False)
     final_observation: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    def outcome(self) -> dict:
+        """The episode's result, JSON-ready (no frames)."""
+        return {
+            "success": self.success,
+            "steps": self.length,
+            "phases_completed": self.phases_completed,
+            "num_phases": self.num_phases,
+            "physics_failure": self.physics_failure,
+            "assembled_parts": self.assembled_parts,
+        }
 
 
 def attempt_seeds(seed: int, index: int) -> tuple[int, int]:
@@ -304,6 +316,7 @@ def record(
     overwrite: bool = False,
     max_attempts: int | None = None,
     progress: bool = True,
+    command: str | None = None,
 ) -> dict:
     """Record the dataset and return the recording summary (also saved as ``meta/sim_envs_recording.json``)."""
     if successes < 0 or failures < 0 or successes + failures == 0:
@@ -348,8 +361,7 @@ def record(
                 )
             block = scheduler.block(successes - kept[True], failures - kept[False])
             for attempt, rollout in map_fn(block):
-                entry = {**asdict(attempt), **{k: v for k, v in asdict(rollout).items()
-                                               if k not in ("frames", "final_observation", "phases")}}
+                entry = {**asdict(attempt), **rollout.outcome()}
                 if kept[rollout.success] >= quota[rollout.success]:
                     discarded.append(entry)
                 else:
@@ -363,7 +375,7 @@ def record(
                     break
         dataset.finalize()
         summary = {
-            "command": " ".join(sys.argv) if sys.argv else None,
+            "command": command,
             "settings": asdict(settings),
             "seed": seed,
             "repo_id": repo_id,
@@ -416,9 +428,12 @@ def main(argv: list[str] | None = None) -> None:
                            args.max_episode_steps)
     try:
         summary = record(settings, args.successes, args.failures, args.root, args.repo_id, seed=args.seed,
-                         num_workers=args.num_workers, overwrite=args.overwrite, max_attempts=args.max_attempts)
+                         num_workers=args.num_workers, overwrite=args.overwrite, max_attempts=args.max_attempts,
+                         command=shlex.join(["python", "-m", "sim_envs.record", *(argv or sys.argv[1:])]))
     except (FileExistsError, ValueError) as err:
         parser.error(str(err))
+    except RuntimeError as err:  # quotas not filled within --max-attempts
+        parser.exit(1, f"error: {err}\n")
     print(f"Wrote {len(summary['episodes'])} episodes ({args.successes} successful, {args.failures} failed) "
           f"from {summary['attempts']} attempts to {args.root.resolve()} (repo_id {args.repo_id}).")
 

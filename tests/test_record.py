@@ -194,3 +194,14 @@ def test_depth_cameras_are_depth_videos(tmp_path):
     # 12-bit log quantisation: a few mm of error at table distances (a few edge pixels are off by more).
     close = np.abs(depth[0] - expected_mm) <= 5.0 + 0.02 * expected_mm
     assert close.mean() > 0.98
+
+
+def test_gives_up_cleanly_when_a_label_never_comes(tmp_path, capsys):
+    # 5 steps are far too few to assemble anything: no success can come.
+    with pytest.raises(SystemExit) as exc:
+        main(["--task", "one_leg", "--randomness", "low", "--obs-type", "state", "--successes", "1",
+              "--failures", "0", "--max-episode-steps", "5", "--max-attempts", "3", "--root", str(tmp_path / "ds"),
+              "--repo-id", "local/test"])
+    assert exc.value.code == 1
+    assert "Gave up after 3 attempts with 0/1 successes" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
