@@ -18,7 +18,7 @@ output heads are re-initialised with small random weights so that the adaptive O
 non-trivial velocity field; timings of trained models may differ (dopri5's evaluation count depends on
 the field). Observations are state vectors (no image encoder), as with the franka `state` datasets.
 
-Usage: python benchmarks/planning_latency.py [--sizes paper small] [--variants hdflow hd hf fd]
+Usage: python benchmarks/planning_latency.py [--sizes small paper] [--variants hdflow hd hf fd]
 Writes benchmarks/results/planning_latency.md (command, machine, date) and prints the tables.
 """
 
@@ -122,30 +122,38 @@ class CallRecorder:
         return time.perf_counter() - start
 
 
-def time_planning(policy: HDFlowPolicy, repeats: int, generator: torch.Generator) -> dict:
+def time_planning(policy: HDFlowPolicy, repeats: int, warmup: bool, generator: torch.Generator) -> dict:
+    """Replanning step (median of `repeats`), its network calls replayed, and select_action per env step.
+
+    select_action per env step = (time of a step that does not replan) + (replanning step) / H, the MPC
+    schedule of Algorithm 2 (one replanning every H steps), measured from its two parts.
+    """
+    horizon = policy.config.subgoal_interval
     policy.reset()
-    policy.select_action(observation(generator))  # filters one step and plans (warm-up)
+    with torch.no_grad():
+        policy._start_step(observation(generator))  # filter one observation, look up the goal
     rows = torch.arange(1)
+    if warmup:
+        policy._plan(rows)
+    recorder = CallRecorder(policy)  # records the calls of the first timed step
     plan_times = []
-    for _ in range(repeats):
+    for i in range(repeats):
         start = time.perf_counter()
         policy._plan(rows)
         plan_times.append(time.perf_counter() - start)
-    recorder = CallRecorder(policy)
-    policy._plan(rows)
-    recorder.remove()
+        if i == 0:
+            recorder.remove()
     network = statistics.median(recorder.replay() for _ in range(repeats))
-    steps = 2 * policy.config.subgoal_interval
-    policy.reset()
+    steps = min(horizon - 1, 10)  # steps after a plan do not replan (steps_done < H)
     observations = [observation(generator) for _ in range(steps)]
     start = time.perf_counter()
-    with torch.no_grad():
-        for obs in observations:
-            policy.select_action(obs)
-    per_step = (time.perf_counter() - start) / steps
-    return {"replan_ms": 1e3 * statistics.median(plan_times), "network_ms": 1e3 * network,
-            "high_evals": recorder.count("high"), "low_evals": recorder.count("low"),
-            "energy_evals": recorder.count("energy"), "select_ms": 1e3 * per_step}
+    for obs in observations:
+        policy.select_action(obs)
+    step = (time.perf_counter() - start) / steps
+    replan = statistics.median(plan_times)
+    return {"replan_ms": 1e3 * replan, "network_ms": 1e3 * network, "high_evals": recorder.count("high"),
+            "low_evals": recorder.count("low"), "energy_evals": recorder.count("energy"),
+            "step_ms": 1e3 * step, "select_ms": 1e3 * (step + replan / horizon)}
 
 
 def peak_memory_mb(device: str) -> float:
@@ -154,7 +162,8 @@ def peak_memory_mb(device: str) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def time_training(policy: HDFlowPolicy, batch_sizes: tuple[int, int], iters: int, generator: torch.Generator) -> dict:
+def time_training(policy: HDFlowPolicy, batch_sizes: tuple[int, int], iters: int, warmup: bool,
+                  generator: torch.Generator) -> dict:
     config = policy.config
     policy.train()
     b1, b2 = batch_sizes
@@ -167,7 +176,7 @@ def time_training(policy: HDFlowPolicy, batch_sizes: tuple[int, int], iters: int
         config.success_key: torch.arange(b1) % 2 == 0,
     }
     config.training_stage = "world_model"
-    stage1 = _time_steps(policy, lambda: policy.forward(batch), iters) / b1
+    stage1 = _time_steps(policy, lambda: policy.forward(batch), iters, warmup) / b1
     mem1 = peak_memory_mb(config.device)
     episodes, length, d = 16, config.num_subgoals * config.subgoal_interval, policy.world_model.latent_dim
     policy._latent_data = LatentDataset(
@@ -179,24 +188,24 @@ def time_training(policy: HDFlowPolicy, batch_sizes: tuple[int, int], iters: int
         plan_length=config.plan_length, plan_stride=config.plan_stride, segment_length=config.subgoal_interval,
     )
     config.training_stage = "planner"
-    stage2 = _time_steps(policy, lambda: policy._planner_loss(b2), iters) / b2
+    stage2 = _time_steps(policy, lambda: policy._planner_loss(b2), iters, warmup) / b2
     config.training_stage = "both"
     policy.eval()
     return {"stage1_samples_s": 1 / stage1, "stage2_samples_s": 1 / stage2, "stage1_mem": mem1,
             "stage2_mem": peak_memory_mb(config.device)}
 
 
-def _time_steps(policy, loss_fn, iters: int) -> float:
-    """Seconds per forward + backward (after one warm-up step)."""
+def _time_steps(policy, loss_fn, iters: int, warmup: bool) -> float:
+    """Seconds per forward + backward (median; after one untimed warm-up step if `warmup`)."""
     params = [p for p in policy.parameters() if p.requires_grad]
     times = []
-    for i in range(iters + 1):
+    for i in range(iters + int(warmup)):
         start = time.perf_counter()
         loss, _ = loss_fn()
         loss.backward()
         for p in params:
             p.grad = None
-        if i:
+        if i or not warmup:
             times.append(time.perf_counter() - start)
     return statistics.median(times)
 
@@ -215,67 +224,84 @@ def machine() -> str:
             f"{torch.get_num_threads()} intra-op threads, load average at the start {load}")
 
 
+# Per-size measurement budget: the paper size is slow on a CPU (fd's dense 700-token DDPM above all).
+BUDGET = {
+    "paper": {"repeats": 1, "warmup": False, "train_iters": 1, "train_batch": (4, 4)},
+    "small": {"repeats": 3, "warmup": True, "train_iters": 2, "train_batch": (8, 16)},
+}
+
+
+def report(header: list[str], results: dict[str, dict[str, dict]], started: datetime.datetime) -> str:
+    lines = list(header)
+    for size, per_variant in results.items():
+        latent, budget = make_config(size, "hdflow"), BUDGET[size]
+        lines += [f"## Size `{size}` (latent {latent.deter_dim + latent.stoch_dim}, planner transformers "
+                  f"{latent.planner_num_layers} layers x {latent.planner_hidden_dim}, {latent.planner_num_heads} heads)",
+                  "", f"Replanning step: median of {budget['repeats']} (warm-up: {budget['warmup']}).", "",
+                  "| variant | replanning step (ms) | network evaluations only (ms) | step / network | "
+                  "high-level / low-level / energy network calls | env step without replanning (ms) | "
+                  "select_action per env step (ms) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for variant, r in per_variant.items():
+            lines.append(f"| {variant} | {r['replan_ms']:.1f} | {r['network_ms']:.1f} | "
+                         f"{r['replan_ms'] / r['network_ms']:.2f} | {r['high_evals']} / {r['low_evals']} / "
+                         f"{r['energy_evals']} | {r['step_ms']:.2f} | {r['select_ms']:.2f} |")
+        if "hdflow" in per_variant:
+            ratios = [f"hdflow / {v} = {per_variant['hdflow']['replan_ms'] / per_variant[v]['replan_ms']:.2f}"
+                      for v in ("hd", "hf", "fd") if v in per_variant]
+            if ratios:
+                lines += ["", "Replanning-step ratios: " + ", ".join(ratios) + " (paper, lamp, from 88 / 142 / 53 / "
+                          "197 ms: hdflow/hd 0.62, hdflow/hf 1.66, hdflow/fd 0.45)."]
+        b1, b2 = budget["train_batch"]
+        lines += ["", f"Training throughput (stage 1: batch {b1} windows of 32 frames; stage 2: batch {b2} planner "
+                  "samples; forward + backward, no optimiser step). Peak memory: the process's peak resident set "
+                  "size after the phase (cumulative over the run, so only increases are informative).", "",
+                  "| variant | stage 1 samples/s | peak RSS after stage 1 (MiB) | stage 2 samples/s | "
+                  "peak RSS after stage 2 (MiB) |", "| --- | --- | --- | --- | --- |"]
+        for variant, r in per_variant.items():
+            lines.append(f"| {variant} | {r['stage1_samples_s']:.2f} | {r['stage1_mem']:.0f} | "
+                         f"{r['stage2_samples_s']:.2f} | {r['stage2_mem']:.0f} |")
+        lines.append("")
+    took = (datetime.datetime.now(datetime.UTC) - started).total_seconds()
+    lines.append(f"Benchmark time so far: {took:.0f} s.")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument("--sizes", nargs="+", default=["small", "paper"], choices=list(SIZES))
     parser.add_argument("--variants", nargs="+", default=["hdflow", "hd", "hf", "fd"],
                         choices=["hdflow", "hd", "hf", "fd"])
-    parser.add_argument("--repeats", type=int, default=3, help="timed replanning steps (median)")
-    parser.add_argument("--train-iters", type=int, default=2, help="timed training steps per stage (median)")
-    parser.add_argument("--train-batch", nargs=2, type=int, default=[8, 16], metavar=("STAGE1", "STAGE2"))
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--output", type=Path, default=Path(__file__).parent / "results" / "planning_latency.md")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     started = datetime.datetime.now(datetime.UTC)
-    lines = ["# Planning latency (HDFlow vs ablations)", "",
-             f"- Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`",
-             f"- Machine: {machine()}", f"- Date: {started:%Y-%m-%d %H:%M} UTC", "- Device: CPU, batch 1",
-             "- Step counts (all variants): high level 100 DDPM steps (hf: rectified flow, dopri5 from 20 steps); "
-             "low level rectified flow dopri5 from 20 steps (hd: 100 DDPM steps); fd: 100 DDPM steps over the "
-             "whole 700-step trajectory. K = 20 subgoals, H = 35 (one_leg).",
-             "- Untrained networks with re-initialised output heads (see the script's docstring); "
-             "observations are state vectors.", ""]
+    header = ["# Planning latency (HDFlow vs ablations)", "",
+              f"- Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`",
+              f"- Machine: {machine()}", f"- Date: {started:%Y-%m-%d %H:%M} UTC", "- Device: CPU, batch 1",
+              "- Step counts (all variants): high level 100 DDPM steps (hf: rectified flow, dopri5 from 20 steps); "
+              "low level rectified flow dopri5 from 20 steps (hd: 100 DDPM steps); fd: 100 DDPM steps over the "
+              "whole 700-step trajectory. K = 20 subgoals, H = 35 (one_leg). EBM guidance and manifold "
+              "projection on for hdflow and hd (the config defaults), off for hf and fd.",
+              "- Untrained networks with re-initialised output heads (see the script's docstring); "
+              "observations are state vectors.", ""]
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, dict]] = {}
     for size in args.sizes:
-        results = {}
+        budget = BUDGET[size]
+        results[size] = {}
         for variant in args.variants:
             generator = torch.Generator().manual_seed(0)
             torch.manual_seed(0)
-            config = make_config(size, variant)
-            policy = make_policy(config, generator)
-            results[variant] = {**time_planning(policy, args.repeats, generator),
-                                **time_training(policy, tuple(args.train_batch), args.train_iters, generator)}
-            print(size, variant, {k: round(v, 2) for k, v in results[variant].items()}, flush=True)
+            policy = make_policy(make_config(size, variant), generator)
+            results[size][variant] = {
+                **time_planning(policy, budget["repeats"], budget["warmup"], generator),
+                **time_training(policy, budget["train_batch"], budget["train_iters"], budget["warmup"], generator),
+            }
+            print(size, variant, {k: round(v, 2) for k, v in results[size][variant].items()}, flush=True)
             del policy
-        latent = make_config(size, "hdflow")
-        lines += [f"## Size `{size}` (latent {latent.deter_dim + latent.stoch_dim}, planner transformers "
-                  f"{latent.planner_num_layers} layers x {latent.planner_hidden_dim})", "",
-                  "| variant | replanning step (ms) | network evaluations only (ms) | step / network | "
-                  "high-level / low-level / energy network calls | select_action per env step (ms) |",
-                  "| --- | --- | --- | --- | --- | --- |"]
-        for variant, r in results.items():
-            lines.append(f"| {variant} | {r['replan_ms']:.1f} | {r['network_ms']:.1f} | "
-                         f"{r['replan_ms'] / r['network_ms']:.2f} | {r['high_evals']} / {r['low_evals']} / "
-                         f"{r['energy_evals']} | {r['select_ms']:.2f} |")
-        if "hdflow" in results:
-            ratios = [f"hdflow / {v} = {results['hdflow']['replan_ms'] / results[v]['replan_ms']:.2f}"
-                      for v in ("hd", "hf", "fd") if v in results]
-            lines += ["", "Replanning-step ratios: " + ", ".join(ratios) + " (paper, lamp: hdflow/hd 0.62, "
-                      "hdflow/fd 0.45, hdflow/hf 1.66).", ""]
-        lines += [f"Training throughput (stage 1: batch {args.train_batch[0]} windows of 32 frames; stage 2: "
-                  f"batch {args.train_batch[1]} planner samples; forward + backward, no optimiser step). "
-                  "Peak memory: the process's peak resident set size after the phase (cumulative over the run).",
-                  "", "| variant | stage 1 samples/s | peak RSS after stage 1 (MiB) | stage 2 samples/s | "
-                  "peak RSS after stage 2 (MiB) |", "| --- | --- | --- | --- | --- |"]
-        for variant, r in results.items():
-            lines.append(f"| {variant} | {r['stage1_samples_s']:.2f} | {r['stage1_mem']:.0f} | "
-                         f"{r['stage2_samples_s']:.2f} | {r['stage2_mem']:.0f} |")
-        lines.append("")
-    took = (datetime.datetime.now(datetime.UTC) - started).total_seconds()
-    lines.append(f"Total benchmark time: {took:.0f} s.")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+            args.output.write_text(report(header, results, started))  # partial results survive an interruption
+    print(args.output.read_text())
 
 
 if __name__ == "__main__":
