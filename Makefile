@@ -7,21 +7,37 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 RUN_ENV := HF_HUB_OFFLINE=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl TOKENIZERS_PARALLELISM=false
 PYTEST_ARGS ?=
+DEMO_ARGS ?=
 
-.PHONY: venv test demo datasets clean-venv
+.PHONY: venv system-deps test demo clean-venv
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
 	@test -n "$(PY312)" || { echo "Python 3.12 not found: install it (LeRobot 0.6.1 needs Python >= 3.12)"; exit 1; }
 	@test -x $(PY) || $(PY312) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
 	$(PY) -m pip install -e '.[test]'
 	@touch $(STAMP)
 
+# FFmpeg's shared libraries let torchcodec decode dataset videos; without them LeRobot falls back to
+# PyAV (slower, and it prints a long warning). Installed with apt when we may; never fatal.
+FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
+system-deps:
+	@if ldconfig -p 2>/dev/null | grep -q 'libavutil\.so\.5[678]'; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(FFMPEG_LIBS) >/dev/null) \
+		|| echo "note: could not install FFmpeg libraries; LeRobot will decode videos with PyAV"; \
+	else echo "note: FFmpeg 5/6 shared libraries not found; LeRobot will decode videos with PyAV (apt-get install $(FFMPEG_LIBS))"; fi
+
 # The whole test suite, offline. pytest exits 5 when it collects no test, which fails this target.
 test: $(STAMP)
 	$(RUN_ENV) $(PY) -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
+
+# record -> lerobot-train -> lerobot-eval on one_leg, on CPU; budgets via DEMO_ARGS (see --help).
+demo: $(STAMP)
+	$(RUN_ENV) $(PY) -m lerobot_hdflow.demo $(DEMO_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

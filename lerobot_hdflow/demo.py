@@ -1,0 +1,140 @@
+"""The README's first command: record -> lerobot-train -> lerobot-eval on a Franka assembly task, on CPU.
+
+Every phase runs LeRobot's (or our recorder's) real command line in a subprocess, with its progress
+shown as it goes, so the demo exercises exactly what a user would type. A recorded dataset is reused
+when it is already complete (never overwritten); each training run gets a fresh, timestamped folder.
+
+    python -m lerobot_hdflow.demo                 # defaults sized for about 20 minutes on 2 CPU cores
+    python -m lerobot_hdflow.demo --steps 6000    # a bigger budget trains longer and succeeds more
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+# Small networks for a CPU run. Everything else (step counts of the samplers, guidance, projection,
+# subgoal interval) stays at the paper's values.
+CPU_POLICY_FLAGS = {
+    "stoch_num_vars": 8,
+    "stoch_num_classes": 8,
+    "deter_dim": 128,
+    "wm_hidden_dim": 128,
+    "embed_dim": 64,
+    "idm_hidden_dim": 128,
+    "planner_num_layers": 2,
+    "planner_num_heads": 4,
+    "planner_hidden_dim": 128,
+    "ebm_num_layers": 2,
+    "ebm_num_heads": 4,
+    "ebm_hidden_dim": 128,
+    "contrastive_projection_dim": 32,
+}
+
+
+def _bin(name: str) -> str:
+    """A console script of the running interpreter's environment (the venv the demo runs in)."""
+    candidate = Path(sys.executable).with_name(name)
+    return str(candidate) if candidate.exists() else name
+
+
+def run_phase(title: str, cmd: list[str], timings: dict[str, float], env: dict[str, str]) -> None:
+    print(f"\n=== {title} ===\n$ {shlex.join(cmd)}", flush=True)
+    start = time.perf_counter()
+    result = subprocess.run(cmd, env=env)
+    timings[title] = time.perf_counter() - start
+    if result.returncode != 0:
+        raise SystemExit(f"{title} failed (exit {result.returncode}); the command is printed above.")
+    print(f"--- {title}: {timings[title]:.0f} s", flush=True)
+
+
+def dataset_is_complete(root: Path) -> bool:
+    """A LeRobotDataset the recorder finished: its metadata is written last, atomically."""
+    return (root / "meta" / "info.json").is_file() and (root / "meta" / "episodes").is_dir()
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="one_leg")
+    p.add_argument("--randomness", default="low", choices=("low", "med", "high"))
+    p.add_argument("--successes", type=int, default=60, help="successful demonstrations to record")
+    p.add_argument("--failures", type=int, default=30, help="failed demonstrations to record")
+    p.add_argument("--steps", type=int, default=3000, help="lerobot-train steps (both stages)")
+    p.add_argument("--world-model-fraction", type=float, default=0.5, help="share of --steps for stage 1")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--workers", type=int, default=2, help="processes for recording and evaluation")
+    p.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (default: task limit)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    timings: dict[str, float] = {}
+    repo_id = f"local/{args.task}_{args.randomness}_demo"
+    data_root = args.out / "data" / f"{args.task}_{args.randomness}_s{args.successes}_f{args.failures}"
+    run_dir = args.out / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
+    episode_limit = ["--max-episode-steps", str(args.max_episode_steps)] if args.max_episode_steps else []
+
+    if dataset_is_complete(data_root):
+        print(f"Reusing the dataset recorded earlier at {data_root}")
+    else:
+        run_phase(
+            "record",
+            [sys.executable, "-m", "sim_envs.record", "--task", args.task, "--randomness", args.randomness,
+             "--obs-type", "state", "--successes", str(args.successes), "--failures", str(args.failures),
+             "--root", str(data_root), "--repo-id", repo_id, "--seed", str(args.seed),
+             "--num-workers", str(args.workers), *episode_limit],
+            timings, env,
+        )
+
+    train_dir = run_dir / "train"
+    policy_flags = [f"--policy.{k}={v}" for k, v in CPU_POLICY_FLAGS.items()]
+    run_phase(
+        "train",
+        [_bin("lerobot-train"), "--policy.type=hdflow", f"--dataset.repo_id={repo_id}",
+         f"--dataset.root={data_root}", f"--output_dir={train_dir}", f"--steps={args.steps}",
+         f"--policy.world_model_steps={int(args.steps * args.world_model_fraction)}",
+         f"--batch_size={args.batch_size}", "--policy.vision_backbone=cnn", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--save_freq={args.steps}", "--log_freq=100", "--num_workers=0",
+         f"--seed={args.seed}", *policy_flags],
+        timings, env,
+    )
+
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    eval_dir = run_dir / "eval"
+    run_phase(
+        "eval",
+        [_bin("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=franka_assembly",
+         f"--env.task={args.task}", f"--env.randomness={args.randomness}", "--env.obs_type=state",
+         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.workers, args.eval_episodes)}",
+         f"--output_dir={eval_dir}", "--policy.device=cpu", f"--seed={args.seed + 10_000}"],
+        timings, env,
+    )
+
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    success = info["overall"]["pc_success"]
+    videos = sorted(str(p) for p in (eval_dir / "videos").rglob("*.mp4"))
+    summary = {"task": args.task, "randomness": args.randomness, "success_rate_pc": success,
+               "eval_episodes": args.eval_episodes, "seconds": timings, "checkpoint": str(checkpoint),
+               "eval_info": str(eval_dir / "eval_info.json"), "videos": videos}
+    (run_dir / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\nHDFlow on {args.task} ({args.randomness}): {success:.1f}% success over {args.eval_episodes} episodes")
+    print(f"checkpoint:  {checkpoint}\neval_info:   {eval_dir / 'eval_info.json'}")
+    print(f"videos:      {eval_dir / 'videos'} ({len(videos)} files)\nsummary:     {run_dir / 'demo_summary.json'}")
+    print("time per phase: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
