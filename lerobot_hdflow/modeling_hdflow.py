@@ -133,7 +133,6 @@ class HDFlowPolicy(PreTrainedPolicy):
         if config.training_stage == "planner":
             self.world_model.requires_grad_(False)
         self._latent_data: LatentDataset | None = None
-        self._checked_batch = False
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot contract
