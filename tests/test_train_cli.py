@@ -100,5 +100,12 @@ def test_train_image_dataset_both_stages(point_image_dataset, tmp_path):
     assert "recon/observation.images.front" in output
     from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 
+    from lerobot.policies.factory import make_pre_post_processors
+    from test_policy_contract import observation
+
     policy = HDFlowPolicy.from_pretrained(checkpoint(out))
     assert "observation.images.front" in policy.config.image_features
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint(out)))
+    obs = pre(observation(point_image_dataset, batch_size=2))
+    assert obs["observation.images.front"].shape == (2, 3, 32, 32)
+    assert post(policy.select_action(obs)).shape == (2, 8)
