@@ -45,7 +45,7 @@ def test_expert_succeeds_at_harder_randomisation(level, seed):
     assert info["is_success"], info
 
 
-@pytest.mark.parametrize("mode", ["missed_grasp", "misalignment", "early_stop", "skip_phase"])
+@pytest.mark.parametrize("mode", ["missed_grasp", "dropped_grasp", "misalignment", "early_stop", "skip_phase"])
 def test_failure_modes_really_fail(mode):
     env = FrankaAssemblyEnv(randomness="low", max_episode_steps=450)
     info, phases = rollout(env, make_expert(env, failure_mode=mode, seed=3), seed=0)

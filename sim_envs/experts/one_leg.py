@@ -29,7 +29,8 @@ PAD_HALF = 0.012  # finger pad half thickness in the pushing direction
 GRASP_BELOW_TOP = 0.03  # TCP this far below the leg's top end when grasping
 SCREW_YAW_START, SCREW_YAW_END = 2.2, -0.6  # heading range of one turn (keeps joint 7 within limits)
 SCREW_YAW_STEP = 0.25
-MAX_TRIES = 3
+MAX_TRIES = 4
+SEAT_TOLERANCE = 0.004  # m: how snugly the expert wants the tabletop in the fixture corner
 
 
 class OneLegExpert(Expert):
@@ -159,8 +160,12 @@ class OneLegExpert(Expert):
         g = Goal(self._retreat_goal((0.0, 0.03)), np.pi / 2, CLOSE, 0.025)
         if self.target_reached(g, tol=0.02):
             self.tries["push"] += 1
-            if self.recover and not self.task.tabletop_assembled() and self.tries["push"] < MAX_TRIES:
-                self._go("px_above")
+            pos, yaw = self._top()
+            error = pos[:2] - ASSEMBLED_TOP_XY
+            # The env accepts 1 cm, but later screwing torques the tabletop: insist on a snug fit.
+            seated = error[0] > -SEAT_TOLERANCE and error[1] < SEAT_TOLERANCE and abs(wrap_angle(yaw, np.pi / 2)) < 0.05
+            if self.recover and not seated and self.tries["push"] < MAX_TRIES:
+                self._go("px_above" if error[0] <= -SEAT_TOLERANCE else "py_above")
             else:
                 self._go("leg_above")
         return g
@@ -234,9 +239,9 @@ class OneLegExpert(Expert):
             self.tries["insert"] += 1
             if self.recover and self.tries["insert"] < MAX_TRIES:
                 self._go("carry")
-            else:
+            else:  # a demonstrator who did not notice lets go of the leg where it is
                 self.hold = None
-                self._go("screw_open")
+                self._go("release")
         if self.skip == "screw" and self.state == "screw_open":
             self._go("release")
         return g

@@ -126,7 +126,7 @@ class OneLegTask(AssemblyTask):
     </body>
     <body name="square_table_leg" pos="{LEG_NOMINAL[0]} {LEG_NOMINAL[1]} {LEG_HALF_LENGTH}" childclass="furniture">
       <freejoint name="square_table_leg_free"/>
-      <geom name="leg" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}" mass="0.05" material="leg_mat" friction="1.0 0.01 0.001" contype="9" conaffinity="11"/>
+      <geom name="leg" type="cylinder" size="{LEG_RADIUS} {LEG_HALF_LENGTH}" mass="0.05" material="leg_mat" friction="1.0 0.01 0.002" condim="6" contype="9" conaffinity="11"/>
     </body>
   </worldbody>
   <equality>
