@@ -361,7 +361,9 @@ def record(
                 )
             block = scheduler.block(successes - kept[True], failures - kept[False])
             for attempt, rollout in map_fn(block):
-                entry = {**asdict(attempt), **rollout.outcome()}
+                entry = {"attempt_index": attempt.index, "env_seed": attempt.env_seed,
+                         "expert_seed": attempt.expert_seed, "attempted_failure_mode": attempt.failure_mode,
+                         **rollout.outcome()}
                 if kept[rollout.success] >= quota[rollout.success]:
                     discarded.append(entry)
                 else:

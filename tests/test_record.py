@@ -138,14 +138,18 @@ def test_labels_follow_env_not_intent(tmp_path, monkeypatch):
     settings = EnvSettings("one_leg", "low", "state")
     real_make = EnvSettings.make
     monkeypatch.setattr(EnvSettings, "make", lambda self: _ScriptedSuccess(real_make(self)))
-    summary = record(settings, successes=2, failures=3, root=tmp_path / "ds", repo_id="local/test", seed=3,
+    summary = record(settings, successes=2, failures=3, root=tmp_path / "ds", repo_id="local/test", seed=0,
                      progress=False)
     kept = summary["episodes"]
     assert sum(e["success"] for e in kept) == 2 and sum(not e["success"] for e in kept) == 3
     for e in kept + summary["discarded_attempts"]:
         assert e["success"] == (e["env_seed"] % 3 == 0)
     # Attempts are written in order; extra episodes of a full label are discarded, not relabelled.
-    assert [e["index"] for e in kept] == sorted(e["index"] for e in kept)
+    assert [e["attempt_index"] for e in kept] == sorted(e["attempt_index"] for e in kept)
+    # The scripted wrapper ignores the expert: with seed 0 an attempted failure succeeds and attempted
+    # successes fail, and they are kept under the label the env gave them.
+    assert any(e["attempted_failure_mode"] is not None and e["success"] for e in kept)
+    assert any(e["attempted_failure_mode"] is None and not e["success"] for e in kept)
     _, cols = _columns(tmp_path / "ds")
     assert [bool(f.ravel()[0]) for f in _per_episode(cols, EPISODE_SUCCESS)] == [e["success"] for e in kept]
 
