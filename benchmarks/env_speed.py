@@ -17,7 +17,6 @@ import json
 import os
 import time
 
-import numpy as np
 from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
 
 from sim_envs.env import VALID_TASKS
