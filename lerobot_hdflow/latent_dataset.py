@@ -267,11 +267,11 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
     if not success_t.any():
         raise ValueError("The dataset has no successful episode (long enough to plan over); HDFlow's planners "
                          f"learn from successful episodes (success flag '{config.success_key}').")
-    if config.needs_failed_episodes and success_t.all():
+    if config.use_ebm_guidance and success_t.all():
         raise ValueError(
-            "The dataset has no failed episode, but the energy model and the contrastive loss learn from "
-            "failed episodes. Record failures, or switch both off with --policy.use_ebm_guidance=false "
-            "--policy.contrastive_weight=0."
+            f"No failed episode has at least subgoal_interval + 1 = {segment_length + 1} frames, but the energy "
+            "model learns from failed plans. Record longer failures, lower --policy.subgoal_interval, or "
+            "switch the energy model off with --policy.use_ebm_guidance=false."
         )
     task_t = torch.tensor(tasks, device=device)
     goals_t = torch.stack(goals)

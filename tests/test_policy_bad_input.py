@@ -73,3 +73,10 @@ def test_inference_before_planner_training_says_so(point_dataset):
     policy, pre, _, _ = make_tiny(point_dataset)
     with pytest.raises(RuntimeError, match=r"not been through stage 2"):
         policy.select_action(pre(observation(point_dataset)))
+
+
+def test_only_short_failures_stop_the_energy_model_with_the_fix(dataset_factory):
+    data = dataset_factory("short_failures", num_success=2, num_failed=2, episode_length=[12, 12, 4, 4])
+    policy, pre, _, _ = make_tiny(data)
+    with pytest.raises(ValueError, match=r"No failed episode has at least subgoal_interval \+ 1 = 5.*use_ebm_guidance=false"):
+        train_steps(policy, pre, training_batches(data, policy.config), 4)
