@@ -41,7 +41,11 @@ class HDFlowConfig(PreTrainedConfig):
     ``world_model_steps`` optimiser steps of ``lerobot-train``, then freezes it, builds the static latent
     dataset and trains the planners and the energy model for the remaining steps.
     ``"world_model"`` / ``"planner"`` train one stage only (the latter on a stage-1 checkpoint given with
-    ``--policy.path``).
+    ``--policy.path``; its batches come from the static latent dataset, so LeRobot then loads single frames
+    instead of stage-1 windows). Stage-1 windows are ``sequence_length`` frames plus one far-future frame
+    (``goal_offset``, clamped by LeRobot to the episode's last frame: the goal observation). The static
+    dataset is built from all episodes of the training dataset (``--dataset.episodes`` is not seen by the
+    policy). ``goal_tasks`` is filled in by stage 2 (the tasks whose goal latents the checkpoint holds).
 
     Variants (the paper's ablations): ``hdflow`` (diffusion subgoals, rectified-flow segments), ``hd``
     (diffusion at both levels), ``hf`` (flow at both levels), ``fd`` (flat diffusion over the whole
