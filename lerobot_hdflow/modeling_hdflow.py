@@ -111,6 +111,12 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.dataset_meta = dataset_meta
         # Per-episode success flags of the training dataset (None without one, e.g. in lerobot-eval).
         self._success_table = None if dataset_meta is None else check_training_data(dataset_meta, config)
+        if dataset_meta is not None and config.training_stage == "planner" and config.pretrained_path is None:
+            raise ValueError(
+                "training_stage='planner' trains the planners on a frozen, already trained world model: give the "
+                "stage-1 checkpoint with --policy.path=<run>/checkpoints/<step>/pretrained_model (or train both "
+                "stages with --policy.training_stage=both)."
+            )
 
         self.world_model = make_world_model(config)
         latent_dim = self.world_model.latent_dim

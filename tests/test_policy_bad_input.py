@@ -80,3 +80,8 @@ def test_only_short_failures_stop_the_energy_model_with_the_fix(dataset_factory)
     policy, pre, _, _ = make_tiny(data)
     with pytest.raises(ValueError, match=r"No failed episode has at least subgoal_interval \+ 1 = 5.*use_ebm_guidance=false"):
         train_steps(policy, pre, training_batches(data, policy.config), 4)
+
+
+def test_planner_stage_from_scratch_asks_for_a_stage_one_checkpoint(point_dataset):
+    with pytest.raises(ValueError, match=r"training_stage='planner'.*--policy\.path"):
+        make_tiny(point_dataset, training_stage="planner")
