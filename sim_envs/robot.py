@@ -137,6 +137,11 @@ class PandaArm:
         ranges = model.jnt_range[[model.joint(j).id for j in ARM_JOINTS]]
         self.q_low, self.q_high = ranges[:, 0] + 0.02, ranges[:, 1] - 0.02
         self._ik_data = mujoco.MjData(model)
+        self._eye7, self._damping_eye = np.eye(7), np.eye(6)
+        # the arm's joints come first and in order in every scene (panda.xml is merged before the task)
+        assert (np.diff(self.arm_qpos) == 1).all() and (np.diff(self.arm_dof) == 1).all()
+        self.arm_qpos_slice = slice(int(self.arm_qpos[0]), int(self.arm_qpos[-1]) + 1)
+        self.arm_dof_slice = slice(int(self.arm_dof[0]), int(self.arm_dof[-1]) + 1)
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
         self.robot_bodies = {
@@ -172,29 +177,32 @@ class PandaArm:
         Damped least squares on the 6-D pose error (position in m, rotation vector in rad) with a small
         null-space pull towards HOME_QPOS so the redundant elbow stays in a well-conditioned posture.
         """
-        m, d = self.model, self._ik_data
+        m, d, arm = self.model, self._ik_data, self.arm_qpos_slice
         d.qpos[:] = self.data.qpos
-        q = d.qpos[self.arm_qpos].copy()
+        q = d.qpos[arm].copy()
+        err = np.empty(6)
         for _ in range(iterations):
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
             pos, quat = self.ee_pose(d)
-            err = np.concatenate([target_pos - pos, quat_to_rotvec(quat_mul(target_quat, quat_conj(quat)))])
+            err[:3] = target_pos - pos
+            err[3:] = quat_to_rotvec(quat_mul(target_quat, quat_conj(quat)))
             mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
-            jac = np.vstack([self._jacp[:, self.arm_dof], self._jacr[:, self.arm_dof]])
+            jac = np.vstack([self._jacp[:, self.arm_dof_slice], self._jacr[:, self.arm_dof_slice]])
+            posture = 0.03 * (HOME_QPOS - q)
             free = np.ones(7, bool)
             for _ in range(2):
                 # Joints that the step would drive past a limit are frozen and the step re-solved, so the
                 # other joints take over instead of the solution stalling at the limit.
                 j = jac * free
-                jjt = j @ j.T + damping**2 * np.eye(6)
-                dq = j.T @ np.linalg.solve(jjt, err)
-                null = (np.eye(7) - j.T @ np.linalg.solve(jjt, j)) * free
-                dq += null @ (0.03 * (HOME_QPOS - q))
-                blocked = ((q + dq < self.q_low) & (dq < 0)) | ((q + dq > self.q_high) & (dq > 0))
+                sol = np.linalg.solve(j @ j.T + self._damping_eye * damping**2, np.column_stack([err, j]))
+                null = (self._eye7 - j.T @ sol[:, 1:]) * free
+                dq = j.T @ sol[:, 0] + null @ posture
+                step = q + dq
+                blocked = ((step < self.q_low) & (dq < 0)) | ((step > self.q_high) & (dq > 0))
                 if not blocked.any():
                     break
                 free &= ~blocked
             q = np.clip(q + dq, self.q_low, self.q_high)
-            d.qpos[self.arm_qpos] = q
+            d.qpos[arm] = q
         return q
