@@ -51,6 +51,7 @@ def write_point_dataset(
     num_failed: int = 4,
     episode_length: int | list[int] = 24,
     with_image: bool = False,
+    video: bool = False,
     with_success_key: bool = True,
     with_goal_keys: bool = False,
     seed: int = 0,
@@ -69,12 +70,12 @@ def write_point_dataset(
         features["episode_success"] = {"dtype": "bool", "shape": (1,), "names": None}
     if with_image:
         features["observation.images.front"] = {
-            "dtype": "image",
+            "dtype": "video" if video else "image",
             "shape": (IMAGE_SIZE, IMAGE_SIZE, 3),
             "names": ["height", "width", "channels"],
         }
     repo_id = f"local/{root.name}"
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=video)
     rng = np.random.default_rng(seed)
     num_episodes = num_success + num_failed
     lengths = [episode_length] * num_episodes if isinstance(episode_length, int) else list(episode_length)

@@ -1,0 +1,61 @@
+"""The static latent dataset of stage 2: episode reading, plan / segment indexing, goals."""
+
+import torch
+from conftest import TINY_POLICY_KWARGS
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_policy
+
+from lerobot_hdflow.configuration_hdflow import HDFlowConfig
+from lerobot_hdflow.latent_dataset import READ_WINDOW, _read_episode, build_latent_dataset, medoid
+
+
+def test_windowed_video_reads_match_frame_by_frame_reads(dataset_factory):
+    lengths = [24, READ_WINDOW + 6, 24]  # one episode spans two read windows
+    data = dataset_factory("video", with_image=True, video=True, num_success=2, num_failed=1, episode_length=lengths)
+    meta = LeRobotDatasetMetadata(data.repo_id, root=data.root)
+    assert meta.video_keys == ["observation.images.front"]
+    key = "observation.images.front"
+    windowed = LeRobotDataset(data.repo_id, root=data.root,
+                              delta_timestamps={key: [i / meta.fps for i in range(READ_WINDOW)]})
+    plain = LeRobotDataset(data.repo_id, root=data.root)
+    episode = meta.episodes[1]
+    start, end = episode["dataset_from_index"], episode["dataset_to_index"]
+    frames = _read_episode(windowed, start, end, [key])[key]
+    assert frames.shape == (lengths[1], 3, 32, 32)
+    assert torch.equal(frames, torch.stack([plain[i][key] for i in range(start, end)]))
+
+
+def test_plans_segments_and_goals_index_the_filtered_episodes(point_dataset):
+    meta = LeRobotDatasetMetadata(point_dataset.repo_id, root=point_dataset.root)
+    config = HDFlowConfig(**TINY_POLICY_KWARGS)
+    policy = make_policy(config, ds_meta=meta).eval()
+    data = build_latent_dataset(policy.world_model, config, meta, meta.stats, "cpu")
+    h, k, length = config.subgoal_interval, config.num_subgoals, point_dataset.episode_length
+    assert data.latents.shape == (10 * length, policy.world_model.latent_dim)
+    assert data.success.tolist() == [True] * 6 + [False] * 4
+
+    # Subgoals at t0 + k H; slots past the episode's end repeat its last latent.
+    episode, t0 = torch.tensor([2]), torch.tensor([length - 1 - h - 2])
+    plan, z_start = data.plans(episode, t0)
+    base = 2 * length
+    expected = [min(int(t0) + i * h, length - 1) for i in range(1, k + 1)]
+    assert torch.equal(plan[0], data.latents[[base + t for t in expected]])
+    assert torch.equal(z_start[0], data.latents[base + int(t0)])
+
+    torch.manual_seed(0)
+    segments = data.sample_segments(16)
+    assert segments["segment"].shape == (16, h, data.latents.shape[1])
+    assert torch.equal(segments["z_end"], segments["segment"][:, -1])
+    plans = data.sample_plans(16, successful=False)
+    assert plans["plan"].shape == (16, k, data.latents.shape[1])
+
+    # Goal of a successful episode: encode_goal of its final frame; the task goal: their medoid.
+    successful_goals = data.goals[data.success]
+    assert torch.equal(data.task_goals[0], medoid(successful_goals))
+    assert torch.equal(data.goals[~data.success], data.task_goals[0].expand(4, -1))
+    assert data.manifold_bank(1000).shape == (6 * (length - h), k, data.latents.shape[1])
+
+
+def test_medoid_is_the_most_central_point():
+    points = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.4, 0.1], [5.0, 5.0]])
+    assert torch.equal(medoid(points), points[2])
