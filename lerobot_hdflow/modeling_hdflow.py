@@ -301,7 +301,8 @@ class HDFlowPolicy(PreTrainedPolicy):
             raise RuntimeError(
                 "This policy holds no goal latent: it has not been through stage 2 (planner training), and "
                 f"the observation carries no goal keys ({cfg.goal_key_prefix}*). Train the planners first "
-                "(--policy.training_stage=both or planner)."
+                "(--policy.training_stage=both or planner). In a lerobot-train run with --env.type, evaluate "
+                f"only after the stage switch at step {cfg.world_model_steps} (--env_eval_freq)."
             )
         tasks = batch.get("task")
         if isinstance(tasks, str):
