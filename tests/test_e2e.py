@@ -93,25 +93,37 @@ def test_cpu_config_evaluates_in_simulation_during_training(recorded, tmp_path):
     assert len(videos) == 1 and videos[0].stat().st_size > 0
 
 
-@pytest.fixture(scope="module")
-def eval_on_another_task(trained, tmp_path_factory) -> subprocess.CompletedProcess:
-    """A one_leg checkpoint (2 parts: environment_state of 14) evaluated on lamp (3 parts: 21)."""
-    out = tmp_path_factory.mktemp("e2e") / "eval_lamp"
-    return lerobot_eval(trained, out, "--env.task=lamp", "--env.obs_type=state", "--eval.n_episodes=1",
-                        "--eval.batch_size=1", "--env.episode_length=5")
+# A one_leg state checkpoint (environment_state of 14: 2 parts) evaluated on lamp (3 parts: 21), and on
+# one_leg with cameras only (no observation.state / environment_state at all).
+MISMATCHES = {
+    "another_task": (["--env.task=lamp", "--env.obs_type=state"], "observation.environment_state"),
+    "another_obs_type": (["--env.task=one_leg", "--env.obs_type=pixels", "--env.image_size=64"], "observation.state"),
+}
 
 
-def test_eval_on_another_task_fails(eval_on_another_task):
-    assert eval_on_another_task.returncode != 0
+@pytest.fixture(scope="module", params=sorted(MISMATCHES))
+def mismatched_eval(request, trained, tmp_path_factory) -> tuple[subprocess.CompletedProcess, str, Path]:
+    flags, feature = MISMATCHES[request.param]
+    out = tmp_path_factory.mktemp("e2e") / f"eval_{request.param}"
+    result = lerobot_eval(trained, out, *flags, "--eval.n_episodes=1", "--eval.batch_size=1", "--env.episode_length=3")
+    return result, feature, out
+
+
+def test_eval_with_other_features_fails(mismatched_eval):
+    result, _, out = mismatched_eval
+    assert result.returncode != 0
+    assert not (out / "eval_info.json").exists()
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "No feature check yet: lerobot-eval dies inside the normaliser with 'RuntimeError: The size of tensor a "
-    "(21) must match the size of tensor b (14) at non-singleton dimension 1', naming no feature. The check "
-    "belongs in the HDFlow preprocessor (first step: observation keys/shapes vs config.input_features)."))
-def test_eval_on_another_task_names_the_mismatched_feature(eval_on_another_task):
-    errors = re.findall(r"^[\w.]*(?:Error|Exception): .*$", eval_on_another_task.stderr, flags=re.MULTILINE)
-    assert errors, eval_on_another_task.stderr[-3000:]
+    "No feature check yet. Another task: lerobot-eval dies inside the normaliser with 'RuntimeError: The "
+    "size of tensor a (21) must match the size of tensor b (14) at non-singleton dimension 1'; another obs "
+    "type: \"KeyError: 'observation.state'\" from HDFlowPolicy._observe. Neither says that the checkpoint "
+    "was trained on other features. The check belongs at the start of the HDFlow preprocessor (observation "
+    "keys/shapes vs config.input_features), before normalisation."))
+def test_eval_with_other_features_names_the_feature_and_the_checkpoint(mismatched_eval):
+    result, feature, _ = mismatched_eval
+    errors = re.findall(r"^[\w.]*(?:Error|Exception): .*$", result.stderr, flags=re.MULTILINE)
+    assert errors, result.stderr[-3000:]
     error = errors[-1]  # the exception lerobot-eval exits with
-    for expected in ("observation.environment_state", "14", "21"):
-        assert expected in error, error
+    assert feature in error and ("checkpoint" in error or "trained" in error), error
