@@ -71,7 +71,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="processes for recording and evaluation")
-    p.add_argument("--max-episode-steps", type=int, default=None, help="shorter episodes (default: task limit)")
+    p.add_argument("--max-episode-steps", type=int, default=None, help="recorded episode limit (default: task's)")
+    p.add_argument("--eval-episode-length", type=int, default=None, help="eval episode limit (default: task's)")
+    p.add_argument("--policy-flag", action="append", default=[], metavar="NAME=VALUE",
+                   help="extra --policy.NAME=VALUE for lerobot-train, repeatable (e.g. ode_solver=euler)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
@@ -100,6 +103,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     train_dir = run_dir / "train"
     policy_flags = [f"--policy.{k}={v}" for k, v in CPU_POLICY_FLAGS.items()]
+    policy_flags += [f"--policy.{flag}" for flag in args.policy_flag]
     run_phase(
         "train",
         [_bin("lerobot-train"), "--policy.type=hdflow", f"--dataset.repo_id={repo_id}",
@@ -113,12 +117,13 @@ def main(argv: list[str] | None = None) -> dict:
 
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     eval_dir = run_dir / "eval"
+    eval_limit = [f"--env.episode_length={args.eval_episode_length}"] if args.eval_episode_length else []
     run_phase(
         "eval",
         [_bin("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=franka_assembly",
          f"--env.task={args.task}", f"--env.randomness={args.randomness}", "--env.obs_type=state",
          f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.workers, args.eval_episodes)}",
-         f"--output_dir={eval_dir}", "--policy.device=cpu", f"--seed={args.seed + 10_000}"],
+         f"--output_dir={eval_dir}", "--policy.device=cpu", f"--seed={args.seed + 10_000}", *eval_limit],
         timings, env,
     )
 
