@@ -127,23 +127,25 @@ def test_assembly_holds_after_release(solved_low):
     assert all(info["assembled_parts"].values())
 
 
-def _seed_where(env, failure_mode, part):
-    """An expert seed whose failure hits `part` (the expert draws the faulty part from its seed)."""
+def _expert_where(env, failure_mode, attribute, value):
+    """An expert whose fault draw (from its seed) set `attribute` to `value`, e.g. the part it hits."""
     for seed in range(50):
         expert = make_expert(env, failure_mode=failure_mode, seed=seed)
         expert.reset()
-        if expert.faulty_part == part:
+        if getattr(expert, attribute) == value:
             return make_expert(env, failure_mode=failure_mode, seed=seed)
-    raise AssertionError(f"no seed below 50 makes {failure_mode} hit the {part}")
+    raise AssertionError(f"no seed below 50 gives {failure_mode} {attribute}={value!r}")
 
 
-@pytest.mark.parametrize("failure_mode,phases_reached", [("missed_grasp", 1), ("dropped_grasp", 2)])
-def test_failure_modes_really_fail(failure_mode, phases_reached):
-    """A missed or dropped bulb never gets into the socket; the expert finishes without noticing."""
-    env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None, max_episode_steps=600)
-    expert = _seed_where(env, failure_mode, "bulb")
-    info, trace = run_episode(env, expert, seed=0)
-    assert not info["is_success"]
+@pytest.mark.parametrize(
+    "failure_mode,attribute,value,steps,phases_reached",
+    [("dropped_grasp", "faulty_part", "bulb", 600, 2), ("early_stop", "stop_at", "bulb_lift", 300, 1)],
+)
+def test_failure_modes_really_fail(failure_mode, attribute, value, steps, phases_reached):
+    """A dropped bulb, or a demonstrator who stops holding it, never gets the bulb into the socket."""
+    env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None, max_episode_steps=steps)
+    info, trace = run_episode(env, _expert_where(env, failure_mode, attribute, value), seed=0)
+    assert not info["is_success"] and not info["physics_failure"]
     assert info["phases_completed"] == phases_reached  # base pushed (and bulb lifted), never inserted
     assert not env.assembly.thread.engaged and not info["assembled_parts"]["lamp_bulb"]
     assert trace[-1][1] in ("retreat", "stopped")  # the expert had finished: more time would not help

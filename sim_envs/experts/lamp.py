@@ -73,8 +73,8 @@ class LampExpert(Expert):
         if fm == "missed_grasp":
             self.grasp_offset[self.faulty_part] = np.array([rng.choice([-1, 1]) * rng.uniform(0.035, 0.045), 0.0])
         if fm == "misalignment":
-            # The bulb lands on the collar rim, beside the socket; the hood on the collar instead of the foot.
-            reach = rng.uniform(0.012, 0.018) if self.faulty_part == "bulb" else rng.uniform(0.03, 0.04)
+            # The bulb lands on the collar rim beside the socket; the hood half off the foot.
+            reach = rng.uniform(0.012, 0.018) if self.faulty_part == "bulb" else rng.uniform(0.045, 0.06)
             self.place_offset[self.faulty_part] = reach * unit
         self._go("bulb_above" if self.skip == "push" else "px_above")
 

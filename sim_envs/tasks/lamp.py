@@ -177,9 +177,10 @@ class LampTask(AssemblyTask):
       {self.thread.mjcf_body()}
     </body>
     <body name="lamp_bulb" pos="{BULB_NOMINAL[0]} {BULB_NOMINAL[1]} {SCREW_HALF_LENGTH}" childclass="lamp">
+      <!-- condim 6: rolling friction, so a dropped bulb lying on its side stops instead of rolling away -->
       <freejoint name="lamp_bulb_free"/>
       <geom name="bulb_screw" type="cylinder" size="{SCREW_RADIUS} {SCREW_HALF_LENGTH}" mass="0.02" material="lamp_metal"/>
-      <geom name="bulb_glass" type="cylinder" pos="0 0 {SCREW_HALF_LENGTH + GLASS_HALF_LENGTH}" size="{GLASS_RADIUS} {GLASS_HALF_LENGTH}" mass="0.03" material="glass_mat" friction="1.0 0.01 0.001"/>
+      <geom name="bulb_glass" type="cylinder" pos="0 0 {SCREW_HALF_LENGTH + GLASS_HALF_LENGTH}" size="{GLASS_RADIUS} {GLASS_HALF_LENGTH}" mass="0.03" material="glass_mat" friction="1.0 0.01 0.001" condim="6"/>
     </body>
     <body name="lamp_hood" pos="{HOOD_NOMINAL[0]} {HOOD_NOMINAL[1]} {SHADE_HALF_HEIGHT}" childclass="lamp">
       <freejoint name="lamp_hood_free"/>
