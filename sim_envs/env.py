@@ -9,7 +9,6 @@ from gymnasium import spaces
 
 from sim_envs.robot import (
     CONTROL_HZ,
-    MAX_GRIPPER_WIDTH,
     NEUTRAL_QUAT,
     PHYSICS_TIMESTEP,
     PandaArm,

@@ -37,7 +37,6 @@ class Expert:
             raise ValueError(f"Unknown failure_mode {failure_mode!r}; valid: None or one of {FAILURE_MODES}")
         self.env = env.unwrapped
         self.failure_mode = failure_mode
-        self._seed = seed
         self.rng = np.random.default_rng(seed)
         self.steps = 0
 

@@ -6,7 +6,14 @@ top-down, carry its bottom over the tabletop's free-corner hole, lower it until 
 then screw: open, turn the hand back, regrasp, turn clockwise while descending along the planned
 helix (pitch / 2pi per radian), until the thread is seated; release and retreat. Without a failure
 mode the expert re-checks its work and retries a push, grasp or insertion that did not succeed; with
-a failure mode it carries on blindly after the fault, like a demonstrator who did not notice.
+a failure mode it carries on blindly after the fault, like a demonstrator who did not notice:
+
+- noise_burst: 15-35 steps of large Gaussian action noise (gripper included) from a random step 40-250;
+- missed_grasp: the grasp lands 3-4 cm beside the leg, the fingers close on air;
+- dropped_grasp: the gripper opens 2-12 steps into the carry and the leg falls;
+- misalignment: the leg is lowered 16-24 mm off the hole axis, the thread cannot engage, it is let go;
+- early_stop: the demonstrator stops (holds still) before grasping, carrying, inserting or screwing;
+- skip_phase: the push into the fixture or the screwing is left out.
 """
 
 from __future__ import annotations
