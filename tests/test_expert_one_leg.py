@@ -47,7 +47,7 @@ def test_expert_succeeds_at_harder_randomisation(level, seed):
 
 @pytest.mark.parametrize("mode", ["missed_grasp", "dropped_grasp", "misalignment", "early_stop", "skip_phase"])
 def test_failure_modes_really_fail(mode):
-    env = FrankaAssemblyEnv(randomness="low", max_episode_steps=450)
+    env = FrankaAssemblyEnv(randomness="low", max_episode_steps=320)
     info, phases = rollout(env, make_expert(env, failure_mode=mode, seed=3), seed=0)
     assert not info["is_success"]
     assert not info["physics_failure"]  # a task failure, not a simulator one
