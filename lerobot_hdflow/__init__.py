@@ -5,5 +5,6 @@ Importing this package registers ``--policy.type=hdflow``; LeRobot finds `HDFlow
 """
 
 from .configuration_hdflow import HDFlowConfig
+from .processor_hdflow import FeatureCheckProcessorStep  # registered for loading saved preprocessors
 
-__all__ = ["HDFlowConfig"]
+__all__ = ["FeatureCheckProcessorStep", "HDFlowConfig"]

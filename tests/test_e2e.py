@@ -115,12 +115,6 @@ def test_eval_with_other_features_fails(mismatched_eval):
     assert not (out / "eval_info.json").exists()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "No feature check yet. Another task: lerobot-eval dies inside the normaliser with 'RuntimeError: The "
-    "size of tensor a (21) must match the size of tensor b (14) at non-singleton dimension 1'; another obs "
-    "type: \"KeyError: 'observation.state'\" from HDFlowPolicy._observe. Neither says that the checkpoint "
-    "was trained on other features. The check belongs at the start of the HDFlow preprocessor (observation "
-    "keys/shapes vs config.input_features), before normalisation."))
 def test_eval_with_other_features_names_the_feature_and_the_checkpoint(mismatched_eval):
     result, feature, _ = mismatched_eval
     errors = re.findall(r"^[\w.]*(?:Error|Exception): .*$", result.stderr, flags=re.MULTILINE)

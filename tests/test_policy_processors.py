@@ -67,3 +67,22 @@ def test_goal_keys_must_cover_every_observation_feature():
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (8,))}
     with pytest.raises(ValueError, match=r"missing \['observation.goal.environment_state'\]"):
         config.validate_features()
+
+
+def test_preprocessor_names_features_the_checkpoint_was_not_trained_on(point_dataset, tmp_path):
+    import pytest
+    from lerobot.policies.factory import make_pre_post_processors
+
+    policy, pre, post, _ = make_tiny(point_dataset)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded, _ = make_pre_post_processors(policy.config, pretrained_path=str(tmp_path))
+    for pipeline in (pre, loaded):
+        obs = observation(point_dataset)
+        obs["observation.environment_state"] = torch.zeros(1, 3)
+        with pytest.raises(ValueError, match=r"'observation.environment_state' has shape \(1, 3\).*checkpoint was trained"):
+            pipeline(obs)
+        obs = observation(point_dataset)
+        del obs["observation.state"]
+        with pytest.raises(ValueError, match=r"no 'observation.state', but this HDFlow checkpoint was trained on it"):
+            pipeline(obs)
