@@ -26,27 +26,12 @@ import json
 from pathlib import Path
 
 from lerobot_hdflow.configuration_hdflow import PAPER_SUBGOAL_INTERVALS
+# The CPU config uses the demo's small networks; samplers, guidance and intervals stay at the paper's values.
+from lerobot_hdflow.demo import CPU_POLICY_FLAGS as CPU_POLICY
 
 CONFIG_DIR = Path(__file__).resolve().parent
 OBS_TYPES = ("state", "pixels_state")
 
-# Same small networks as the CPU demo (lerobot_hdflow/demo.py); samplers, guidance and intervals stay
-# at the paper's values.
-CPU_POLICY = {
-    "stoch_num_vars": 8,
-    "stoch_num_classes": 8,
-    "deter_dim": 128,
-    "wm_hidden_dim": 128,
-    "embed_dim": 64,
-    "idm_hidden_dim": 128,
-    "planner_num_layers": 2,
-    "planner_num_heads": 4,
-    "planner_hidden_dim": 128,
-    "ebm_num_layers": 2,
-    "ebm_num_heads": 4,
-    "ebm_hidden_dim": 128,
-    "contrastive_projection_dim": 32,
-}
 
 
 def paper_config(task: str, obs_type: str) -> dict:
