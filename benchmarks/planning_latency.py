@@ -46,7 +46,7 @@ PAPER_STEP_COUNTS = {"num_train_timesteps": 1000, "num_inference_steps": 100, "o
 SIZES = {
     # Paper (Appendix tables): 32x32 categorical + 1024 deterministic latent, DiT / EBM 4 layers, 8 heads, 512.
     "paper": {},
-    # Small CPU size: 8x8 + 128 latent, 2-layer 128-wide transformers.
+    # The CPU size of configs/one_leg_state_cpu.json and the demo: 8x8 + 128 latent, 2-layer 128-wide transformers.
     "small": {"stoch_num_vars": 8, "stoch_num_classes": 8, "deter_dim": 128, "wm_hidden_dim": 128,
               "embed_dim": 64, "planner_num_layers": 2, "planner_num_heads": 4, "planner_hidden_dim": 128,
               "ebm_num_layers": 2, "ebm_num_heads": 4, "ebm_hidden_dim": 128, "idm_hidden_dim": 128},
