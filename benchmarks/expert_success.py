@@ -22,6 +22,10 @@ JSON_PATH = RESULTS_DIR / "expert_success.json"
 MD_PATH = RESULTS_DIR / "expert_success.md"
 
 
+def load_cells() -> dict:
+    return json.loads(JSON_PATH.read_text())["cells"] if JSON_PATH.exists() else {}
+
+
 def table(cells: dict) -> str:
     tasks = sorted({c["task"] for c in cells.values()})
     levels = [lvl for lvl in VALID_RANDOMNESS if any(c["randomness"] == lvl for c in cells.values())]
@@ -45,14 +49,14 @@ def main():
     p.add_argument("--num-workers", type=int, default=1)
     args = p.parse_args()
 
-    cells = json.loads(JSON_PATH.read_text())["cells"] if JSON_PATH.exists() else {}
     command = command_line()
     for task in args.tasks:
         for level in args.levels:
             info, date = machine_info(), now()
             summary = evaluate(EnvSettings(task, level, "state"), args.episodes, seed=0,
                                num_workers=args.num_workers)
-            cells[f"{task}/{level}"] = {
+            key = f"{task}/{level}"
+            cell = {
                 **{k: v for k, v in summary.items() if k != "per_episode"},
                 "failed_seeds": [e["seed"] for e in summary["per_episode"] if not e["success"]],
                 "physics_failure_seeds": [e["seed"] for e in summary["per_episode"] if e["physics_failure"]],
@@ -60,16 +64,21 @@ def main():
             }
             print(f"{task}/{level}: {summary['success_rate']:.0%} over {args.episodes} seeds")
             RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+            # Re-read before writing: other cells may have been run meanwhile by another invocation.
+            cells = {**load_cells(), key: cell}
             JSON_PATH.write_text(json.dumps({"cells": cells}, indent=2))
 
+    cells = load_cells()
     latest = cells[f"{args.tasks[-1]}/{args.levels[-1]}"]
     text = header("Scripted expert success rate", latest["machine"], command, latest["date"])
     text += table(cells) + "\n\n"
     text += "Success = the env's `info['is_success']` at the end of the episode; env seeds 0..N-1.\n\n"
-    text += "| cell | command | date | load average at start | failed seeds | physics failures |\n|---|---|---|---|---|---|\n"
+    text += ("| cell | command | date | code | load average at start | failed seeds | physics failures |\n"
+             "|---|---|---|---|---|---|---|\n")
     for key, c in sorted(cells.items()):
         load = ", ".join(f"{x:.1f}" for x in c["machine"]["load_average"])
-        text += (f"| {key} | `{c['command']}` | {c['date']} | {load} | {c['failed_seeds']} | "
+        code = c["machine"].get("code", "not recorded")
+        text += (f"| {key} | `{c['command']}` | {c['date']} | {code} | {load} | {c['failed_seeds']} | "
                  f"{c['physics_failures']} |\n")
     MD_PATH.write_text(text)
     print(text)

@@ -4,6 +4,7 @@ import datetime
 import os
 import platform
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -20,10 +21,24 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def code_version() -> str:
+    """Commit of the checkout the benchmark ran from (``+dirty`` when sim_envs/ had local changes)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                                text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "sim_envs"], cwd=root, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "")
+
+
 def machine_info() -> dict:
     import mujoco
 
     return {
+        "code": code_version(),
         "uname": " ".join(platform.uname()),
         "cpu": cpu_model(),
         "nproc": os.cpu_count(),
@@ -51,5 +66,5 @@ def header(title: str, info: dict, command: str, date: str) -> str:
         f"- date: {date}\n"
         f"- machine: `{info['uname']}`; CPU {info['cpu']}, nproc {info['nproc']}; load average at start {load} "
         "(the machine is shared: a high load slows every number here)\n"
-        f"- python {info['python']}, mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
+        f"- code: {info['code']}; python {info['python']}, mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
     )
