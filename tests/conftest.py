@@ -19,6 +19,8 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # The suite runs with 2 pytest workers on 2 cores: one intra-op thread each avoids oversubscription.
 torch.set_num_threads(1)
+# ... and the CLI subprocesses the tests start inherit the same limit.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 GOAL = np.array([0.8, 0.8], dtype=np.float32)
 ACTION_DIM = 8

@@ -14,14 +14,6 @@ FEATURES = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny tensors: one thread avoids OpenMP oversubscription on the shared CI/dev machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
 
 def random_obs(batch=3, features=FEATURES):
     return {k: (torch.rand(batch, *s) if len(s) == 3 else torch.randn(batch, *s)) for k, s in features.items()}

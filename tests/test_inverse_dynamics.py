@@ -1,18 +1,9 @@
 """Inverse dynamics model a_t = MLP(z_t, z_{t+1})."""
 
-import pytest
 import torch
 
 from lerobot_hdflow.inverse_dynamics import InverseDynamics
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny tensors: one thread avoids OpenMP oversubscription on the shared CI/dev machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def test_shapes():

@@ -3,7 +3,6 @@
 import logging
 
 import pytest
-import torch
 from test_policy_contract import make_tiny, observation, train_steps, training_batches
 
 

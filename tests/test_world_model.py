@@ -24,14 +24,6 @@ TINY = dict(rgb_backbone="cnn", stoch_vars=4, stoch_classes=4, deter_dim=16, hid
             goal_warmup_steps=3)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny tensors: one thread avoids OpenMP oversubscription on the shared CI/dev machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
 
 def make_model(seed=0, **overrides):
     torch.manual_seed(seed)
