@@ -5,7 +5,7 @@ shown as it goes, so the demo exercises exactly what a user would type. A record
 when it is already complete (never overwritten); each training run gets a fresh, timestamped folder.
 
     python -m lerobot_hdflow.demo                 # defaults sized for about 20 minutes on 2 CPU cores
-    python -m lerobot_hdflow.demo --steps 6000    # a bigger budget trains longer and succeeds more
+    python -m lerobot_hdflow.demo --steps 6000    # a bigger budget trains longer
 """
 
 from __future__ import annotations
@@ -64,10 +64,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="one_leg")
     p.add_argument("--randomness", default="low", choices=("low", "med", "high"))
-    p.add_argument("--successes", type=int, default=60, help="successful demonstrations to record")
-    p.add_argument("--failures", type=int, default=30, help="failed demonstrations to record")
-    p.add_argument("--steps", type=int, default=3000, help="lerobot-train steps (both stages)")
-    p.add_argument("--world-model-fraction", type=float, default=0.5, help="share of --steps for stage 1")
+    p.add_argument("--successes", type=int, default=40, help="successful demonstrations to record")
+    p.add_argument("--failures", type=int, default=20, help="failed demonstrations to record")
+    p.add_argument("--steps", type=int, default=800, help="lerobot-train steps (both stages)")
+    p.add_argument("--world-model-fraction", type=float, default=0.6, help="share of --steps for stage 1")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="processes for recording and evaluation")
