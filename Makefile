@@ -5,7 +5,9 @@ PY312 := $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
-RUN_ENV := HF_HUB_OFFLINE=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl TOKENIZERS_PARALLELISM=false
+# PYTHONPATH puts this checkout first, so a git worktree sharing another checkout's venv tests its own code.
+RUN_ENV := HF_HUB_OFFLINE=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl TOKENIZERS_PARALLELISM=false \
+	PYTHONPATH=$(CURDIR)$${PYTHONPATH:+:$$PYTHONPATH}
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
