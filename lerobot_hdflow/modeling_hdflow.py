@@ -139,6 +139,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         if config.training_stage == "planner":
             self.world_model.requires_grad_(False)
         self._latent_data: LatentDataset | None = None
+        self._warned_untrained = False
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -297,13 +298,10 @@ class HDFlowPolicy(PreTrainedPolicy):
         cfg = self.config
         if cfg.goal_features and all(k in batch for k in cfg.goal_features):
             return self.world_model.encode_goal({target: batch[k] for k, target in cfg.goal_features.items()})
-        if len(cfg.goal_tasks) == 0:
-            raise RuntimeError(
-                "This policy holds no goal latent: it has not been through stage 2 (planner training), and "
-                f"the observation carries no goal keys ({cfg.goal_key_prefix}*). Train the planners first "
-                "(--policy.training_stage=both or planner). In a lerobot-train run with --env.type, evaluate "
-                f"only after the stage switch at step {cfg.world_model_steps} (--env_eval_freq)."
-            )
+        if not self.planners_trained:
+            # Before stage 2 there are no task goal latents; the untrained planners plan towards a zero latent
+            # (see _warn_untrained_planners): an evaluation then measures untrained planners, it does not crash.
+            return self.task_goals.new_zeros(batch_size, self.task_goals.shape[1])
         tasks = batch.get("task")
         if isinstance(tasks, str):
             tasks = [tasks] * batch_size
@@ -320,14 +318,35 @@ class HDFlowPolicy(PreTrainedPolicy):
         index = torch.tensor([cfg.goal_tasks.index(t) for t in tasks], device=self.task_goals.device)
         return self.task_goals[index]
 
+    @property
+    def planners_trained(self) -> bool:
+        """Whether stage 2 has started: it stores the task goal latents and the manifold bank (both saved in the
+        checkpoint). Before that, e.g. in an in-training evaluation during stage 1, the policy still acts."""
+        return len(self.config.goal_tasks) > 0
+
+    def _warn_untrained_planners(self) -> None:
+        if self._warned_untrained:
+            return
+        self._warned_untrained = True
+        logger.warning(
+            f"HDFlow acts before its planners were trained (stage 2 has not run yet; with training_stage=both it "
+            f"starts after step {self.config.world_model_steps}, this policy is at step {int(self.training_step)}): the high- and "
+            "low-level planners and the energy model are untrained, the goal is a placeholder zero latent unless "
+            "the observation carries goal keys, and the manifold projection is skipped (its bank is built at "
+            "stage 2). An evaluation now measures untrained planners, not HDFlow."
+        )
+
     def _plan(self, rows: Tensor) -> None:
         """Replan the given rows from their current latent: subgoals, then the segment to the first one."""
         z_start, z_goal = self._latent[rows], self._goal[rows]
+        if not self.planners_trained:
+            self._warn_untrained_planners()
         if self.high_level is None:
             segment = self.low_level.sample(z_start, z_goal)[:, : self.config.subgoal_interval]
         else:
+            projector = self.projector if self.planners_trained else None
             subgoals = self.high_level.sample(z_start, z_goal, energy_model=self.energy_model,
-                                              ebm_scale=self.config.ebm_guidance_scale, projector=self.projector)
+                                              ebm_scale=self.config.ebm_guidance_scale, projector=projector)
             segment = self.low_level.sample(z_start, subgoals[:, 0])
         if self._segment is None:
             b, (h, d) = self._latent.shape[0], segment.shape[1:]

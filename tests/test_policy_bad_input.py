@@ -68,12 +68,6 @@ def test_missing_observation_at_inference_is_reported(point_dataset):
         policy.select_action(obs)
 
 
-def test_inference_before_planner_training_says_so(point_dataset):
-    policy, pre, _, _ = make_tiny(point_dataset)
-    with pytest.raises(RuntimeError, match=r"not been through stage 2"):
-        policy.select_action(pre(observation(point_dataset)))
-
-
 def test_only_short_failures_stop_the_energy_model_with_the_fix(dataset_factory):
     data = dataset_factory("short_failures", num_success=2, num_failed=2, episode_length=[12, 12, 4, 4])
     policy, pre, _, _ = make_tiny(data)
