@@ -140,6 +140,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             self.world_model.requires_grad_(False)
         self._latent_data: LatentDataset | None = None
         self._warned_untrained = False
+        self._world_model_terms_logged = False  # this process has logged stage-1 terms (see _enter_planner_stage)
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -172,6 +173,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         """Stage-1 loss on the batch, or stage-2 planner loss on as many static-dataset samples."""
         if self.stage == STAGE_WORLD_MODEL:
             loss, terms = self._world_model_loss(batch)
+            self._world_model_terms_logged = True
         else:
             loss, terms = self._planner_loss(self._batch_size(batch))
         terms["stage"] = float(self.stage)
@@ -238,6 +240,12 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.world_model.requires_grad_(False)
         device = self.training_step.device
         logger.info("HDFlow stage 2: world model frozen; building the static latent dataset.")
+        if self._world_model_terms_logged:
+            logger.info(
+                "HDFlow stage 2 logs the planner terms only; lerobot-train's log keeps the meters of the stage-1 "
+                "terms (wm, recon, kl, idm, contrastive, ...) it has seen and prints them as 0.000 from here on: "
+                "they are not computed in stage 2."
+            )
         data = build_latent_dataset(self.world_model, self.config, self.dataset_meta, self.dataset_stats, device)
         tasks = [str(t) for t in self.dataset_meta.tasks.index]
         if len(tasks) < data.task_goals.shape[0]:
@@ -251,34 +259,39 @@ class HDFlowPolicy(PreTrainedPolicy):
         self._latent_data = data
 
     def _planner_loss(self, batch_size: int) -> tuple[Tensor, dict]:
+        """L_planner and its terms. Only the terms of components this variant has are logged (fd: no hl_loss, no
+        projection_loss; without an energy model: no ebm_loss), so the logged keys depend on the config alone
+        and are the same at every step and on every rank (LeRobot averages each key over the log window and
+        reduces it across processes)."""
         if self._latent_data is None:
             self._enter_planner_stage()
         cfg, data = self.config, self._latent_data
-        zero = self.training_step.new_zeros((), dtype=torch.float32)
-        hl_loss = proj_loss = ebm_loss = zero
-        terms: dict[str, float] = {}
+        weighted: dict[str, tuple[float, Tensor]] = {}  # term -> (lambda, value)
+        diagnostics: dict[str, Tensor] = {}
         plans = data.sample_plans(batch_size)
         if self.high_level is None:
             # Flat diffusion: the whole dense trajectory from z_start towards the goal.
-            ll_loss = self.low_level.loss(plans["plan"], plans["z_start"], plans["z_goal"])
+            weighted["ll_loss"] = (cfg.lambda_ll, self.low_level.loss(plans["plan"], plans["z_start"], plans["z_goal"]))
         else:
             projector = self.projector if cfg.lambda_proj > 0 else None
             hl_loss, extras = self.high_level.loss(plans["plan"], None, plans["z_start"], plans["z_goal"],
                                                    projector=projector)
-            if "projection_loss" in extras:
-                proj_loss = extras["projection_loss"]
+            weighted["hl_loss"] = (cfg.lambda_hl, hl_loss)
             segments = data.sample_segments(batch_size)
-            ll_loss = self.low_level.loss(segments["segment"], segments["z_start"], segments["z_end"])
+            weighted["ll_loss"] = (cfg.lambda_ll, self.low_level.loss(segments["segment"], segments["z_start"],
+                                                                      segments["z_end"]))
+            if "projection_loss" in extras:
+                weighted["projection_loss"] = (cfg.lambda_proj, extras["projection_loss"])
         if self.energy_model is not None:
             failed = data.sample_plans(batch_size, successful=False)
             e_pos = self.energy_model(plans["plan"], None, plans["z_start"], plans["energy_goal"])
             e_neg = self.energy_model(failed["plan"], None, failed["z_start"], failed["energy_goal"])
-            ebm_loss = energy_contrastive_loss(e_pos, e_neg)
-            terms.update(energy_success=e_pos.mean().item(), energy_failure=e_neg.mean().item())
-        loss = cfg.lambda_hl * hl_loss + cfg.lambda_ll * ll_loss + cfg.lambda_ebm * ebm_loss + cfg.lambda_proj * proj_loss
-        values = torch.stack([loss, hl_loss, ll_loss, ebm_loss, proj_loss]).detach().tolist()
-        terms.update(zip(["loss", "hl_loss", "ll_loss", "ebm_loss", "projection_loss"], values, strict=True))
-        return loss, terms
+            weighted["ebm_loss"] = (cfg.lambda_ebm, energy_contrastive_loss(e_pos, e_neg))
+            diagnostics.update(energy_success=e_pos.mean(), energy_failure=e_neg.mean())
+        loss = sum(weight * value for weight, value in weighted.values())
+        logged = {"loss": loss, **{k: v for k, (_, v) in weighted.items()}, **diagnostics}
+        values = torch.stack([v.detach().float() for v in logged.values()]).tolist()  # one host sync
+        return loss, dict(zip(logged, values, strict=True))
 
     # ------------------------------------------------------------------ inference (MPC)
     def _observe(self, batch: Mapping[str, Tensor]) -> Tensor:

@@ -24,7 +24,7 @@ def test_no_failed_episode_needs_ebm_and_contrastive_switched_off(dataset_factor
     # With both switched off the same data trains through both stages.
     policy, pre, _, _ = make_tiny(data, use_ebm_guidance=False, contrastive_weight=0.0)
     logs = train_steps(policy, pre, training_batches(data, policy.config), 4)
-    assert logs[-1]["stage"] == 2.0 and logs[-1]["ebm_loss"] == 0.0
+    assert logs[-1]["stage"] == 2.0 and "ebm_loss" not in logs[-1]  # no energy model: no term
 
 
 def test_short_episodes_are_skipped_with_a_logged_count(dataset_factory, caplog):
