@@ -39,6 +39,7 @@ _SCENE_TEMPLATE = """
   <asset>
     <material name="table_mat" rgba="0.55 0.45 0.35 1"/>
     <material name="floor_mat" rgba="0.3 0.32 0.35 1"/>
+    <material name="fixture_mat" rgba="0.25 0.3 0.4 1"/>
   </asset>
   <worldbody>
     <light name="top" pos="0.4 0 1.5" dir="0 0 -1" directional="true" castshadow="false" diffuse="0.5 0.5 0.5"/>

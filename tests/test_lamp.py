@@ -114,7 +114,7 @@ def test_assembly_holds_after_release(solved_low):
     obs = None
     for _ in range(20):  # the expert retreats upwards, away from the lamp
         obs, _, _, _, info = env.step(expert.act(obs))
-    assert expert.state == "retreat" and all(info["assembled_parts"].values())
+    assert expert.state == "hood_retreat" and all(info["assembled_parts"].values())
     assert task.thread.engaged and task.released()
     # Tug the bulb up with its own weight for a second: the thread holds it and it springs back.
     env.data.xfrc_applied[task.bulb_body, 2] = 0.5
@@ -148,4 +148,4 @@ def test_failure_modes_really_fail(failure_mode, attribute, value, steps, phases
     assert not info["is_success"] and not info["physics_failure"]
     assert info["phases_completed"] == phases_reached  # base pushed (and bulb lifted), never inserted
     assert not env.assembly.thread.engaged and not info["assembled_parts"]["lamp_bulb"]
-    assert trace[-1][1] in ("retreat", "stopped")  # the expert had finished: more time would not help
+    assert trace[-1][1] in ("hood_retreat", "stopped")  # the expert had finished: more time would not help

@@ -1,7 +1,25 @@
-"""Shared machinery of the scripted experts: waypoint tracking and failure-mode bookkeeping.
+"""Shared machinery of the scripted experts: skills, waypoint tracking and failure-mode bookkeeping.
+
+Skills (one per phase type; each a few stages, state names "<skill name>_<stage>"):
+  - `Push(name, part_xy, reach, direction, heading, goal_xy, then)`: above -> down -> push -> retreat;
+    pushes a part through its centre along `direction` until it reaches `goal_xy` (fixture corner).
+  - `Grasp(name, point, held, lift_z, then)`: above -> down -> close -> lift, top-down at `point`;
+    retried (without a failure mode) while `held()` is false after the lift.
+  - `Carry(name, point, held, target_xy, lower_z, then)`: carry -> lower; brings `point` on the held
+    part over `target_xy` (at the current or a given travel height), then lowers it to `lower_z`.
+  - `ThreadInsert(name, point, held, target_xy, floor_z, engaged, then, give_up, retry)`: insert;
+    presses the part onto the hole's floor until its `ScrewThread` engages, retrying from `retry`.
+  - `Screw(name, threads, then)`: open -> rotate_back -> close -> turn, repeated: re-grasps and turns
+    clockwise along the planned helix until a thread is seated.
+  - `Release(name, retreat_z, then)`: release -> retreat; opens the hand where it is and goes up.
+A skill's `then` (and `give_up`) is the next state: a name, or a callable returning one (or None: stay),
+where the expert decides (e.g. re-check the push and retry). A new task's expert subclasses `Expert`,
+draws its failure-mode parameters in `_reset_script()`, registers its skills with `self.add(...)` in
+phase order, wiring each skill's `then` to the next one's first state, and starts with `self.go(...)`.
+The special state "stopped" holds the hand still (early_stop, a skipped phase at the end).
 
 An expert is a closed-loop finite-state machine over the env's privileged state (part poses, the
-controller's TCP target). Each state returns a TCP goal (position, heading about world z, gripper);
+controller's TCP target). Each stage returns a TCP goal (position, heading about world z, gripper);
 `Expert.track` turns it into an action relative to the controller's current target, so goals are
 reached without overshoot. Failure modes perturb the script the way real demonstrations fail; the
 episode's success label always comes from the env.
@@ -9,16 +27,22 @@ episode's success label always comes from the env.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from sim_envs.env import MAX_ROTATION, POSITION_SCALE
-from sim_envs.tasks.base import wrap_angle, yaw_of
+from sim_envs.tasks.base import ScrewThread, wrap_angle, yaw_of
 
 FAILURE_MODES = ("noise_burst", "missed_grasp", "dropped_grasp", "misalignment", "early_stop", "skip_phase")
 
 OPEN, CLOSE = -1.0, 1.0
+Z_PUSH = 0.013  # TCP height while pushing: fingertips 4 mm above the table
+PAD_HALF = 0.012  # finger pad half thickness in the pushing direction
+
+Next = str | Callable[[], str | None] | None
 
 
 @dataclass
@@ -30,7 +54,7 @@ class Goal:
 
 
 class Expert:
-    """Base class: subclasses implement `_goal()` (their state machine) and `_reset_script()`."""
+    """Base class: subclasses implement `_reset_script()`, which registers skills and calls `go`."""
 
     def __init__(self, env, failure_mode: str | None = None, seed: int | None = None):
         if failure_mode is not None and failure_mode not in FAILURE_MODES:
@@ -43,7 +67,34 @@ class Expert:
     def reset(self) -> None:
         self.steps = 0
         self._noise_left = 0
+        self.recover = self.failure_mode is None  # re-check and retry; a faulty demonstrator carries on
+        self.stop_at: str | None = None  # early_stop: the state in which the demonstrator stops
+        self.noise_step: int | None = None  # noise_burst: the step it starts
+        self.drop_step: int | None = None  # dropped_grasp: carry steps before the hand opens
+        self.faulty_part: str | None = None  # the part a grasp/alignment fault hits
+        self.dropped = False
+        self.grip_offset: dict[str, np.ndarray] = {}
+        self.last_gripper = CLOSE
+        self._states: dict[str, tuple[Skill, str]] = {}
         self._reset_script()
+
+    def add(self, *skills: Skill) -> None:
+        for skill in skills:
+            for stage in skill.stages:
+                state = f"{skill.name}_{stage}"
+                if state in self._states or state == "stopped":
+                    raise ValueError(f"expert state {state!r} registered twice")
+                self._states[state] = (skill, stage)
+
+    def go(self, state: str | None) -> None:
+        """Enter `state` (None: stay); an early_stop fault turns its chosen state into "stopped"."""
+        if state is None:
+            return
+        if state != "stopped" and state not in self._states:
+            raise KeyError(f"unknown expert state {state!r}; known: {sorted(self._states)}")
+        self.state, self.t = state, 0
+        if self.stop_at is not None and state == self.stop_at:
+            self.state = "stopped"
 
     def act(self, obs=None) -> np.ndarray:
         self.steps += 1
@@ -53,6 +104,21 @@ class Expert:
             self._noise_left -= 1
             action = np.clip(action + self.rng.normal(0.0, 0.8, 8), -1.0, 1.0)
         return action.astype(np.float32)
+
+    def _goal(self) -> Goal:
+        if self.noise_step is not None and self.steps == self.noise_step:
+            self.start_noise_burst()
+        self.t += 1
+        if self.t == 1:  # the controller target as this state began: what `hold_still` holds
+            target, rel = self.env.tcp_target
+            self.entry = (target, yaw_of(rel))
+        if self.state == "stopped":
+            goal = self.hold_still(self.last_gripper)
+        else:
+            skill, stage = self._states[self.state]
+            goal = getattr(skill, stage)()
+        self.last_gripper = goal.gripper
+        return goal
 
     def start_noise_burst(self, low: int = 15, high: int = 35) -> None:
         self._noise_left = int(self.rng.integers(low, high))
@@ -70,6 +136,7 @@ class Expert:
         action[7] = goal.gripper
         return action
 
+    # ----- helpers for skills ----------------------------------------------------------------------
     def tcp_pos(self) -> np.ndarray:
         return self.env.arm.ee_pose()[0]
 
@@ -82,8 +149,286 @@ class Expert:
             and abs(wrap_angle(goal.yaw - yaw_of(target_rel))) < yaw_tol
         )
 
+    def hold_still(self, gripper: float) -> Goal:
+        """Hold the controller's target as it was when this state began."""
+        return Goal(self.entry[0], self.entry[1], gripper)
+
+    def carried_goal(self, part: str, point: np.ndarray, held: bool, goal_xy, goal_z: float) -> np.ndarray:
+        """TCP position that brings `point` (on the carried `part`, world frame) to (goal_xy, goal_z).
+
+        The TCP-to-part offset is re-measured every step while the part is held; once it is not (a
+        dropped part) the last offset is kept, so the hand goes on as if it still carried it.
+        """
+        if held or part not in self.grip_offset:
+            self.grip_offset[part] = self.tcp_pos() - point
+        return np.array([goal_xy[0], goal_xy[1], goal_z]) + self.grip_offset[part]
+
+    def carry_gripper(self, part: str) -> float:
+        """Closed, except that a dropped_grasp fault opens the hand on its part and keeps it open."""
+        if self.drop_step is None or part != self.faulty_part:
+            return CLOSE
+        self.dropped = self.dropped or self.t >= self.drop_step
+        return OPEN if self.dropped else CLOSE
+
     def _reset_script(self) -> None:
         raise NotImplementedError
 
-    def _goal(self) -> Goal:
-        raise NotImplementedError
+
+def _resolve(then: Next) -> str | None:
+    return then() if callable(then) else then
+
+
+class Skill:
+    """A phase type of an expert's script: `stages` are methods returning the stage's Goal."""
+
+    stages: ClassVar[tuple[str, ...]]
+
+    def __init__(self, expert: Expert, name: str):
+        self.ex, self.name = expert, name
+
+    def go(self, stage: str) -> None:
+        self.ex.go(f"{self.name}_{stage}")
+
+
+class Push(Skill):
+    """Push a part through its centre along `direction` (world xy unit vector) to `goal_xy`.
+
+    The contact point is re-aimed every step: `reach()` is the distance from the part's centre to its
+    face opposite the push (it may depend on the part's heading), `settled()` an extra condition for
+    the push to be done (e.g. a square part squared against the wall).
+    """
+
+    stages = ("above", "down", "push", "retreat")
+
+    def __init__(self, expert, name, *, part_xy: Callable[[], np.ndarray], reach: Callable[[], float],
+                 direction, heading: float, goal_xy, then: Next, z_safe: float, standoff: float = 0.02,
+                 settled: Callable[[], bool] = lambda: True, timeout: int = 80):
+        super().__init__(expert, name)
+        self.part_xy, self.reach, self.settled = part_xy, reach, settled
+        self.u, self.heading, self.goal_xy = np.asarray(direction, float), heading, np.asarray(goal_xy, float)
+        self.then, self.z_safe, self.standoff, self.timeout = then, z_safe, standoff, timeout
+
+    def _start(self, z: float) -> np.ndarray:
+        return np.array([*(self.part_xy() - self.u * (self.reach() + PAD_HALF + self.standoff)), z])
+
+    def above(self) -> Goal:
+        g = Goal(self._start(self.z_safe), self.heading, CLOSE, 0.025)
+        if self.ex.target_reached(g, tol=0.01):
+            self.go("down")
+        return g
+
+    def down(self) -> Goal:
+        g = Goal(self._start(Z_PUSH), self.heading, CLOSE, 0.025)
+        if self.ex.target_reached(g, tol=0.005):
+            self.go("push")
+        return g
+
+    def push(self) -> Goal:
+        xy = self.part_xy()
+        remaining = float((self.goal_xy - xy) @ self.u)
+        press = 0.01 if remaining > 0.01 else 0.004
+        g = Goal(np.array([*(xy - self.u * (self.reach() + PAD_HALF - press)), Z_PUSH]), self.heading, CLOSE, 0.01)
+        if (remaining < 0.003 and self.settled() and self.ex.t > 3) or self.ex.t > self.timeout:
+            self.go("retreat")
+        return g
+
+    def retreat(self) -> Goal:
+        if self.ex.t == 1:
+            self.retreat_to = np.array([*(self.ex.entry[0][:2] - 0.03 * self.u), self.z_safe])
+        g = Goal(self.retreat_to, self.heading, CLOSE, 0.025)
+        if self.ex.target_reached(g, tol=0.02):
+            self.ex.go(_resolve(self.then))
+        return g
+
+
+class Grasp(Skill):
+    """Top-down grasp with the fingers closing along world y: reach above `point()` (TCP goal), descend,
+    close, lift to `lift_z`; retried up to `max_tries` times (without a failure mode) if not `held()`."""
+
+    stages = ("above", "down", "close", "lift")
+
+    def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
+                 lift_z: float, then: Next, z_safe: float, max_tries: int):
+        super().__init__(expert, name)
+        self.point, self.held, self.lift_z, self.then = point, held, lift_z, then
+        self.z_safe, self.max_tries, self.tries = z_safe, max_tries, 0
+
+    def above(self) -> Goal:
+        p = self.point()
+        g = Goal(np.array([p[0], p[1], max(p[2] + 0.07, self.z_safe)]), 0.0, OPEN, 0.025)
+        if self.ex.target_reached(g, tol=0.01):
+            self.go("down")
+        return g
+
+    def down(self) -> Goal:
+        g = Goal(self.point(), 0.0, OPEN, 0.015)
+        if self.ex.target_reached(g, tol=0.004):
+            self.go("close")
+        return g
+
+    def close(self) -> Goal:
+        g = self.ex.hold_still(CLOSE)
+        if self.ex.t >= 5:
+            self.go("lift")
+        return g
+
+    def lift(self) -> Goal:
+        target, _ = self.ex.env.tcp_target
+        g = Goal(np.array([target[0], target[1], self.lift_z]), 0.0, CLOSE, 0.02)
+        if self.ex.target_reached(g, tol=0.01):
+            self.tries += 1
+            if self.ex.recover and not self.held() and self.tries < self.max_tries:
+                self.go("above")
+            else:
+                self.ex.go(_resolve(self.then))
+        return g
+
+
+class Carry(Skill):
+    """Carry the held part so its `point()` comes over `target_xy()`, then lower it to `lower_z()`.
+
+    The carry keeps the TCP at `travel_z` (None: the height it starts at); the lowering ends when the
+    goal is reached within `lower_tol` or after `lower_timeout` steps.
+    """
+
+    stages = ("carry", "lower")
+
+    def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
+                 target_xy: Callable[[], np.ndarray], lower_z: Callable[[], float], then: Next,
+                 travel_z: float | None = None, lower_step: float = 0.015, lower_tol: float = 0.004,
+                 lower_timeout: int = 40):
+        super().__init__(expert, name)
+        self.point, self.held, self.target_xy, self.lower_z, self.then = point, held, target_xy, lower_z, then
+        self.travel_z, self.lower_step, self.lower_tol, self.lower_timeout = travel_z, lower_step, lower_tol, lower_timeout
+
+    def carry(self) -> Goal:
+        ex = self.ex
+        z = ex.env.tcp_target[0][2] if self.travel_z is None else self.travel_z
+        p = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), 0.0)
+        g = Goal(np.array([p[0], p[1], z]), 0.0, ex.carry_gripper(self.name), 0.02)
+        if ex.target_reached(g, tol=0.006) or ex.t > 60:
+            self.go("lower")
+        return g
+
+    def lower(self) -> Goal:
+        ex = self.ex
+        goal = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), self.lower_z())
+        g = Goal(goal, 0.0, ex.carry_gripper(self.name), self.lower_step)
+        if ex.target_reached(g, tol=self.lower_tol) or ex.t > self.lower_timeout:
+            ex.go(_resolve(self.then))
+        return g
+
+
+class ThreadInsert(Skill):
+    """Press the held part's bottom `point()` onto the hole floor at (`target_xy()`, `floor_z()`) until
+    `engaged()`; after 40 steps without engagement retry from state `retry` (up to `max_tries`), then
+    `give_up`. The goal never runs more than `max_press` below the TCP (None: no limit)."""
+
+    stages = ("insert",)
+
+    def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
+                 target_xy: Callable[[], np.ndarray], floor_z: Callable[[], float], engaged: Callable[[], bool],
+                 then: Next, give_up: Next, retry: str, max_tries: int, max_press: float | None = None):
+        super().__init__(expert, name)
+        self.point, self.held, self.target_xy, self.floor_z, self.engaged = point, held, target_xy, floor_z, engaged
+        self.then, self.give_up, self.retry, self.max_tries, self.max_press = then, give_up, retry, max_tries, max_press
+        self.tries = 0
+
+    def insert(self) -> Goal:
+        ex = self.ex
+        goal = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), self.floor_z() - 0.002)
+        if self.max_press is not None:  # press gently: never command far below the TCP
+            goal[2] = max(goal[2], ex.tcp_pos()[2] - self.max_press)
+        g = Goal(goal, 0.0, ex.carry_gripper(self.name), 0.003)
+        if self.engaged():
+            ex.go(_resolve(self.then))
+        elif ex.t > 40:
+            self.tries += 1
+            ex.go(self.retry if ex.recover and self.tries < self.max_tries else _resolve(self.give_up))
+        return g
+
+
+class Screw(Skill):
+    """Screw the inserted part in: open, turn the hand back to `yaw_start`, regrasp, turn clockwise to
+    `yaw_end` while descending along the planned helix (pitch / 2pi per radian, from the regrasp
+    height: the part's own height lags), repeated until one of `threads` is seated or `max_turns`."""
+
+    stages = ("open", "rotate_back", "close", "turn")
+
+    def __init__(self, expert, name, *, threads: Sequence[ScrewThread], then: Next, yaw_start: float = 2.2,
+                 yaw_end: float = -0.6, yaw_step: float = 0.25, max_turns: int = 5):
+        # The default heading range of one turn keeps joint 7 within its limits.
+        super().__init__(expert, name)
+        self.threads, self.then, self.max_turns = threads, then, max_turns
+        self.yaw_start, self.yaw_end, self.yaw_step = yaw_start, yaw_end, yaw_step
+        self.turns = 0
+
+    def seated(self) -> bool:
+        return any(t.engaged and t.descent > t.travel - 3e-4 for t in self.threads)
+
+    def open(self) -> Goal:
+        if self.ex.t == 1:
+            self.anchor = self.ex.entry[0]
+        g = self.ex.hold_still(OPEN)
+        if self.ex.t >= 4:
+            self.go("rotate_back")
+        return g
+
+    def rotate_back(self) -> Goal:
+        g = Goal(self.anchor, self.yaw_start, OPEN)
+        if self.ex.target_reached(g, tol=0.01, yaw_tol=0.03) or self.ex.t > 30:
+            self.go("close")
+        return g
+
+    def close(self) -> Goal:
+        g = Goal(self.anchor, self.yaw_start, CLOSE)
+        if self.ex.t >= 5:
+            target, rel = self.ex.env.tcp_target
+            self.turn_start = (target, yaw_of(rel))
+            self.go("turn")
+        return g
+
+    def turn(self) -> Goal:
+        start_pos, start_yaw = self.turn_start
+        yaw_now = yaw_of(self.ex.env.tcp_target[1])
+        yaw_goal = max(yaw_now - self.yaw_step, self.yaw_end)
+        z = start_pos[2] - self.threads[0].pitch / (2 * np.pi) * (start_yaw - yaw_goal)
+        g = Goal(np.array([start_pos[0], start_pos[1], z]), yaw_goal, CLOSE)
+        if self.seated():
+            self.ex.go(_resolve(self.then))
+        elif yaw_now <= self.yaw_end + 0.02:
+            self.turns += 1
+            if self.turns < self.max_turns:
+                self.go("open")
+            else:
+                self.ex.go(_resolve(self.then))
+        return g
+
+
+class Release(Skill):
+    """Open the hand where it is for `open_steps`, then retreat straight up to `retreat_z`; once there,
+    go to `then` (evaluated once; None stays in the retreat)."""
+
+    stages = ("release", "retreat")
+
+    def __init__(self, expert, name, *, retreat_z: float, then: Next = None, open_steps: int = 4):
+        super().__init__(expert, name)
+        self.retreat_z, self.then, self.open_steps = retreat_z, then, open_steps
+
+    def release(self) -> Goal:
+        if self.ex.t == 1:
+            self.anchor = self.ex.entry
+        g = self.ex.hold_still(OPEN)
+        if self.ex.t >= self.open_steps:
+            self.go("retreat")
+        return g
+
+    def retreat(self) -> Goal:
+        (x, y, _), yaw = self.anchor
+        g = Goal(np.array([x, y, self.retreat_z]), yaw, OPEN, 0.02)
+        if self.ex.t == 1:
+            self.arrived = False
+        if not self.arrived and self.ex.target_reached(g, tol=0.01):
+            self.arrived = True
+            self.ex.go(_resolve(self.then))
+        return g

@@ -4,7 +4,8 @@ A task contributes an MJCF fragment (its parts with free joints, fixtures, mecha
 for a randomisation level, runs its mechanisms once per control step, and judges progress through an
 ordered list of phases and a per-part assembled-pose check. `FrankaAssemblyEnv` only orchestrates:
 it latches phases in order and reports success when every phase is done and every part is assembled.
-New tasks (lamp, round_table, cabinet) subclass `AssemblyTask` and reuse `ScrewThread`.
+New tasks (lamp, round_table, cabinet) subclass `AssemblyTask` and reuse `ScrewThread`, the U-shaped
+wall fixture (`fixture_mjcf`) and, for wide round parts standing on the table, `round_foot_mjcf`.
 """
 
 from __future__ import annotations
@@ -21,6 +22,52 @@ POSITION_TOLERANCE = 0.01
 ORIENTATION_COSINE = 0.94
 
 RANDOMNESS_LEVELS = ("low", "med", "high")
+
+# The U-shaped fixture fixed to the table: its inner corner (back wall, right wall) is where every
+# task's first part is pushed to.
+FIXTURE_BACK_X = 0.70  # inner face of the back wall
+FIXTURE_RIGHT_Y = -0.10  # inner face of the right wall
+FIXTURE_LEFT_Y = 0.32
+WALL_HALF_THICKNESS = 0.01
+WALL_HALF_HEIGHT = 0.02
+
+
+def furniture_default_mjcf(class_name: str, contype: int, conaffinity: int) -> str:
+    """A `<default>` section: the geom class of a task's parts, with the contact parameters every
+    task's furniture shares (wood-like friction, a stiff 4 ms contact) and the task's collision bits."""
+    return f"""
+  <default>
+    <default class="{class_name}">
+      <geom contype="{contype}" conaffinity="{conaffinity}" friction="0.6 0.005 0.0001" solref="0.004 1"/>
+    </default>
+  </default>"""
+
+
+def fixture_mjcf(contype: int, conaffinity: int) -> str:
+    """The fixture's three walls as worldbody geoms (material `fixture_mat` of the scene, robot.py),
+    with the task's collision bits (walls need not collide with the table or with each other)."""
+    wall = f'type="box" material="fixture_mat" contype="{contype}" conaffinity="{conaffinity}" friction="0.3 0.005 0.0001"'
+    back_len = (FIXTURE_LEFT_Y - FIXTURE_RIGHT_Y) / 2 + 2 * WALL_HALF_THICKNESS
+    h = WALL_HALF_HEIGHT
+    return f"""
+    <geom name="fixture_back" {wall} pos="{FIXTURE_BACK_X + WALL_HALF_THICKNESS} {(FIXTURE_LEFT_Y + FIXTURE_RIGHT_Y) / 2} {h}" size="{WALL_HALF_THICKNESS} {back_len} {h}"/>
+    <geom name="fixture_right" {wall} pos="{FIXTURE_BACK_X - 0.1} {FIXTURE_RIGHT_Y - WALL_HALF_THICKNESS} {h}" size="0.1 {WALL_HALF_THICKNESS} {h}"/>
+    <geom name="fixture_left" {wall} pos="{FIXTURE_BACK_X - 0.05} {FIXTURE_LEFT_Y + WALL_HALF_THICKNESS} {h}" size="0.05 {WALL_HALF_THICKNESS} {h}"/>"""
+
+
+def round_foot_mjcf(name: str, radius: float, half_height: float, contype: int, conaffinity: int, attrs: str = "") -> str:
+    """An upright cylinder centred at its body's origin that rests on the table through a square sole.
+
+    MuJoCo's plane-cylinder collider sporadically reports a contact as deep as the radius for a wide
+    upright cylinder (it launched a lamp foot off the table), so the cylinder's own bits must exclude the
+    table's (contype 1 / conaffinity 3 in robot.py; e.g. 4 / 6): it still collides with the robot, the
+    walls and other parts. An invisible 2 mm box sole inscribed in it, with the body's default bits,
+    carries it on the table instead (box-plane contacts are exact). `attrs` go on the cylinder.
+    """
+    sole = radius / np.sqrt(2) - 1e-4
+    return f"""
+      <geom name="{name}" type="cylinder" size="{radius} {half_height}" contype="{contype}" conaffinity="{conaffinity}" {attrs}/>
+      <geom name="{name}_sole" type="box" pos="0 0 {-half_height + 0.001}" size="{sole} {sole} 0.001" mass="0" group="3" rgba="0 0 0 0"/>"""
 
 
 def yaw_of(quat: np.ndarray) -> float:
@@ -130,6 +177,10 @@ class ScrewThread:
     max_tilt: float = np.deg2rad(5.0)
     max_offset: float = 0.004
     friction: float = 0.03
+    # Near-hard impedance for the helix and the weld: with MuJoCo's default (0.9 .. 0.95) both are springs,
+    # a part sank ~5 mm without turning and its own weight lifted it 5 mm out of its seat; this keeps both
+    # within ~0.5 mm (the timestep is too coarse for a stiffer solref).
+    solimp: tuple[float, ...] = (0.99, 0.999, 0.001, 0.5, 2.0)
 
     @property
     def follower(self) -> str:
@@ -148,9 +199,10 @@ class ScrewThread:
 
     def mjcf_equality(self) -> str:
         k = self.pitch / (2 * np.pi)
+        imp = " ".join(map(str, self.solimp))
         return f"""
-        <joint name="{self.name}_helix" joint1="{self.name}_slide" joint2="{self.name}_hinge" polycoef="0 {k:.8f} 0 0 0" solref="0.004 1"/>
-        <weld name="{self.name}_engage" body1="{self.follower}" body2="{self.part}" active="false" solref="0.004 1"/>"""
+        <joint name="{self.name}_helix" joint1="{self.name}_slide" joint2="{self.name}_hinge" polycoef="0 {k:.8f} 0 0 0" solref="0.004 1" solimp="{imp}"/>
+        <weld name="{self.name}_engage" body1="{self.follower}" body2="{self.part}" active="false" solref="0.004 1" solimp="{imp}"/>"""
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.model, self.data = model, data

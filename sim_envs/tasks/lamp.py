@@ -30,18 +30,16 @@ from __future__ import annotations
 import numpy as np
 
 from sim_envs.tasks.base import (
+    FIXTURE_BACK_X,
+    FIXTURE_RIGHT_Y,
     ORIENTATION_COSINE,
     POSITION_TOLERANCE,
     AssemblyTask,
     ScrewThread,
     body_axis,
-)
-from sim_envs.tasks.one_leg import (
-    FIXTURE_BACK_X,
-    FIXTURE_LEFT_Y,
-    FIXTURE_RIGHT_Y,
-    WALL_HALF_HEIGHT,
-    WALL_HALF_THICKNESS,
+    fixture_mjcf,
+    furniture_default_mjcf,
+    round_foot_mjcf,
 )
 
 # lamp_base: body origin at the foot's centre
@@ -71,14 +69,10 @@ HOOD_TOP = KNOB_CENTRE + KNOB_HALF_LENGTH  # knob top, from the hood origin
 SHADE_OUTER = SHADE_INNER + 2 * SHADE_WALL_HALF
 
 # Collision bits (contype, conaffinity). The scene's table is contype 1 / conaffinity 3 and the robot
-# 2 / 1. MuJoCo's plane-cylinder collider sporadically reports a contact as deep as the radius for a
-# wide upright cylinder (it launched the foot off the table), so the foot's cylinder never touches the
-# table (bit 4 only): an invisible square sole inscribed in it carries it instead (box-plane is exact).
+# 2 / 1. The foot's cylinder does not touch the table (see tasks.base.round_foot_mjcf).
 PART_BITS = (1, 7)  # parts: table, robot, each other, walls, the foot
 FOOT_BITS = (4, 6)  # foot cylinder: robot, walls, parts -- not the table
 WALL_BITS = (4, 6)  # fixture walls: robot, the foot, parts
-SOLE_HALF = FOOT_RADIUS / np.sqrt(2) - 1e-4
-THREAD_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 ASSEMBLED_BASE_XY = np.array([FIXTURE_BACK_X - FOOT_RADIUS, FIXTURE_RIGHT_Y + FOOT_RADIUS])
 # Hood origin above the base origin when its rim rests on the foot.
@@ -109,17 +103,6 @@ def _shade_panels() -> list[tuple[tuple[float, float, float], float, tuple[float
         ((r * np.cos(a), r * np.sin(a), 0.0), a, (SHADE_WALL_HALF, half_width, SHADE_HALF_HEIGHT))
         for a in np.arange(8) * np.pi / 4
     ]
-
-
-def fixture_mjcf() -> str:
-    """The U-shaped fixture of one_leg (same walls, same place), as worldbody geoms."""
-    wall = f'type="box" material="fixture_mat" contype="{WALL_BITS[0]}" conaffinity="{WALL_BITS[1]}" friction="0.3 0.005 0.0001"'
-    back_len = (FIXTURE_LEFT_Y - FIXTURE_RIGHT_Y) / 2 + 2 * WALL_HALF_THICKNESS
-    h = WALL_HALF_HEIGHT
-    return f"""
-    <geom name="fixture_back" {wall} pos="{FIXTURE_BACK_X + WALL_HALF_THICKNESS} {(FIXTURE_LEFT_Y + FIXTURE_RIGHT_Y) / 2} {h}" size="{WALL_HALF_THICKNESS} {back_len} {h}"/>
-    <geom name="fixture_right" {wall} pos="{FIXTURE_BACK_X - 0.1} {FIXTURE_RIGHT_Y - WALL_HALF_THICKNESS} {h}" size="0.1 {WALL_HALF_THICKNESS} {h}"/>
-    <geom name="fixture_left" {wall} pos="{FIXTURE_BACK_X - 0.05} {FIXTURE_LEFT_Y + WALL_HALF_THICKNESS} {h}" size="0.05 {WALL_HALF_THICKNESS} {h}"/>"""
 
 
 def _box(c, s, extra: str = "") -> str:
@@ -160,19 +143,13 @@ class LampTask(AssemblyTask):
     <material name="lamp_metal" rgba="0.7 0.7 0.72 1"/>
     <material name="glass_mat" rgba="0.95 0.95 0.8 1"/>
     <material name="hood_mat" rgba="0.35 0.55 0.45 1"/>
-    <material name="fixture_mat" rgba="0.25 0.3 0.4 1"/>
   </asset>
-  <default>
-    <default class="lamp">
-      <geom contype="{PART_BITS[0]}" conaffinity="{PART_BITS[1]}" friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-  </default>
+  {furniture_default_mjcf("lamp", *PART_BITS)}
   <worldbody>
-    {fixture_mjcf()}
+    {fixture_mjcf(*WALL_BITS)}
     <body name="lamp_base" pos="{BASE_NOMINAL[0]} {BASE_NOMINAL[1]} {FOOT_HALF_HEIGHT}" childclass="lamp">
       <freejoint name="lamp_base_free"/>
-      <geom name="foot" type="cylinder" size="{FOOT_RADIUS} {FOOT_HALF_HEIGHT}" mass="0.3" material="lamp_wood" contype="{FOOT_BITS[0]}" conaffinity="{FOOT_BITS[1]}"/>
-      <geom name="foot_sole" type="box" pos="0 0 {-FOOT_HALF_HEIGHT + 0.001}" size="{SOLE_HALF} {SOLE_HALF} 0.001" mass="0" group="3" rgba="0 0 0 0"/>
+      {round_foot_mjcf("foot", FOOT_RADIUS, FOOT_HALF_HEIGHT, *FOOT_BITS, 'mass="0.3" material="lamp_wood"')}
       {collar}
       {self.thread.mjcf_body()}
     </body>
@@ -197,11 +174,6 @@ class LampTask(AssemblyTask):
     def bind(self, model, data) -> None:
         super().bind(model, data)
         self.thread.bind(model, data)
-        # With MuJoCo's default impedance (0.9 .. 0.95) the thread's helix and weld are springs: the
-        # bulb sank ~5 mm without turning and its own weight, pulling up, lifted it 5 mm out of its seat.
-        # Near-hard impedance keeps both within ~0.5 mm (the timestep is too coarse for a stiffer solref).
-        for eq in (model.equality(f"{self.thread.name}_helix").id, self.thread.weld):
-            model.eq_solimp[eq] = THREAD_SOLIMP
         self.base_body, self.bulb_body, self.hood_body = self.part_bodies
         self.bulb_geoms = self.body_geoms(self.bulb_body)
         self.hood_geoms = self.body_geoms(self.hood_body)

@@ -21,11 +21,15 @@ from __future__ import annotations
 import numpy as np
 
 from sim_envs.tasks.base import (
+    FIXTURE_BACK_X,
+    FIXTURE_RIGHT_Y,
     ORIENTATION_COSINE,
     POSITION_TOLERANCE,
     AssemblyTask,
     ScrewThread,
     body_axis,
+    fixture_mjcf,
+    furniture_default_mjcf,
     wrap_angle,
     yaw_of,
 )
@@ -37,12 +41,6 @@ HOLE_HALF = 0.014  # square collision hole (visual and collision)
 BOTTOM_PLATE = 0.002
 LEG_RADIUS = 0.0125
 LEG_HALF_LENGTH = 0.04
-
-FIXTURE_BACK_X = 0.70  # inner face of the back wall
-FIXTURE_RIGHT_Y = -0.10  # inner face of the right wall
-FIXTURE_LEFT_Y = 0.32
-WALL_HALF_THICKNESS = 0.01
-WALL_HALF_HEIGHT = 0.02
 
 ASSEMBLED_TOP_XY = np.array([FIXTURE_BACK_X - TOP_HALF, FIXTURE_RIGHT_Y + TOP_HALF])
 TABLETOP_NOMINAL = np.array([0.46, 0.07])
@@ -99,24 +97,15 @@ class OneLegTask(AssemblyTask):
         equalities = "\n".join(t.mjcf_equality() for t in self.threads)
         # Collision bits: 1 parts and table, 2 robot, 4 fixture vs the tabletop's outline box (so the
         # fixture touches one box instead of every slab box: far fewer contacts), 8 fixture vs the leg.
-        wall = 'type="box" material="fixture_mat" contype="12" conaffinity="6" friction="0.3 0.005 0.0001"'
-        back_len = (FIXTURE_LEFT_Y - FIXTURE_RIGHT_Y) / 2 + 2 * WALL_HALF_THICKNESS
         return f"""
 <mujoco>
   <asset>
     <material name="furniture_wood" rgba="0.85 0.75 0.6 1"/>
     <material name="leg_mat" rgba="0.75 0.62 0.45 1"/>
-    <material name="fixture_mat" rgba="0.25 0.3 0.4 1"/>
   </asset>
-  <default>
-    <default class="furniture">
-      <geom contype="1" conaffinity="3" friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-  </default>
+  {furniture_default_mjcf("furniture", contype=1, conaffinity=3)}
   <worldbody>
-    <geom name="fixture_back" {wall} pos="{FIXTURE_BACK_X + WALL_HALF_THICKNESS} {(FIXTURE_LEFT_Y + FIXTURE_RIGHT_Y) / 2} {WALL_HALF_HEIGHT}" size="{WALL_HALF_THICKNESS} {back_len} {WALL_HALF_HEIGHT}"/>
-    <geom name="fixture_right" {wall} pos="{FIXTURE_BACK_X - 0.1} {FIXTURE_RIGHT_Y - WALL_HALF_THICKNESS} {WALL_HALF_HEIGHT}" size="0.1 {WALL_HALF_THICKNESS} {WALL_HALF_HEIGHT}"/>
-    <geom name="fixture_left" {wall} pos="{FIXTURE_BACK_X - 0.05} {FIXTURE_LEFT_Y + WALL_HALF_THICKNESS} {WALL_HALF_HEIGHT}" size="0.05 {WALL_HALF_THICKNESS} {WALL_HALF_HEIGHT}"/>
+    {fixture_mjcf(contype=12, conaffinity=6)}
     <body name="square_table_top" pos="{TABLETOP_NOMINAL[0]} {TABLETOP_NOMINAL[1]} {TOP_HALF_THICKNESS}" childclass="furniture">
       <freejoint name="square_table_top_free"/>
       <inertial pos="0 0 0" mass="0.25" diaginertia="5.4e-4 5.4e-4 1.07e-3"/>
