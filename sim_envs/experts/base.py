@@ -234,7 +234,7 @@ class Push(Skill):
 
     def retreat(self) -> Goal:
         if self.ex.t == 1:
-            self.retreat_to = np.array([*(self.ex.entry[0][:2] - 0.03 * self.u), self.z_safe])
+            self.retreat_to = np.array([*(self.ex.tcp_pos()[:2] - 0.03 * self.u), self.z_safe])
         g = Goal(self.retreat_to, self.heading, CLOSE, 0.025)
         if self.ex.target_reached(g, tol=0.02):
             self.ex.go(_resolve(self.then))
