@@ -99,6 +99,10 @@ class HDFlowConfig(PreTrainedConfig):
     # Local directory or Hub repo id, loaded from the local Hub cache only (never downloaded at run time).
     dinov2_path: str = "facebook/dinov2-small"
     finetune_vision_backbone: bool = False
+    # The DINOv2 backbone's transformers config (config.to_dict()), filled in when its pretrained weights are loaded
+    # and saved in config.json: loading the checkpoint (--policy.path, --resume) builds the backbone from it and takes
+    # the weights from model.safetensors, so that machine needs no DINOv2 weights in its HF cache.
+    dinov2_config: dict | None = None
     dinov2_image_size: int = 224
     cnn_channels: int = 32
     cnn_image_size: int = 64

@@ -120,8 +120,29 @@ def load_dinov2(model_name_or_path: str) -> nn.Module:
         ) from err
 
 
+def build_dinov2(backbone_config: Mapping) -> nn.Module:
+    """A DINOv2 backbone with the architecture of a stored ``transformers`` config dict (``config.to_dict()``)
+    and freshly initialised weights: the weights of a checkpoint are loaded into it next, so loading a
+    checkpoint needs no DINOv2 weights in the HF cache."""
+    from transformers import AutoConfig, AutoModel
+
+    config = dict(backbone_config)
+    model_type = config.pop("model_type", None)
+    if not model_type:
+        raise ValueError(
+            "The stored DINOv2 config has no 'model_type' (expected a transformers config.to_dict(), e.g. "
+            f"model_type='dinov2'); got keys {sorted(config)}."
+        )
+    return AutoModel.from_config(AutoConfig.for_model(model_type, **config))
+
+
 class Dinov2Encoder(nn.Module):
     """DINOv2 backbone shared by all RGB cameras; embedding = [CLS, mean patch token] of the last layer.
+
+    The backbone comes from `model_name_or_path` (pretrained weights from a local directory or the local HF
+    Hub cache, never downloaded) or, with `backbone_config` (a transformers config dict, as
+    `backbone_config_dict()` returns it and a checkpoint stores it), is built from that config with fresh
+    weights that the caller overwrites with a checkpoint's (see `build_dinov2`).
 
     Images in [0, 1] are resized to `image_size` (a multiple of the patch size; 224 is the resolution
     DINOv2 was trained at) and ImageNet-normalised, as the DINOv2 image processor does (it resizes
@@ -132,10 +153,10 @@ class Dinov2Encoder(nn.Module):
     """
 
     def __init__(self, model_name_or_path: str = "facebook/dinov2-small", finetune: bool = False,
-                 image_size: int = 224, frozen_chunk_size: int = 512):
+                 image_size: int = 224, frozen_chunk_size: int = 512, backbone_config: Mapping | None = None):
         super().__init__()
         self.frozen_chunk_size = frozen_chunk_size
-        self.backbone = load_dinov2(model_name_or_path)
+        self.backbone = load_dinov2(model_name_or_path) if backbone_config is None else build_dinov2(backbone_config)
         patch = self.backbone.config.patch_size
         if image_size % patch != 0:
             raise ValueError(f"DINOv2 image size must be a multiple of its patch size {patch}, got {image_size}.")
@@ -148,6 +169,10 @@ class Dinov2Encoder(nn.Module):
         if not finetune:
             self.backbone.requires_grad_(False)
             self.backbone.eval()
+
+    def backbone_config_dict(self) -> dict:
+        """The backbone's transformers config as a JSON-serialisable dict (what `backbone_config` takes)."""
+        return self.backbone.config.to_dict()
 
     def train(self, mode: bool = True) -> Dinov2Encoder:
         super().train(mode)
@@ -177,6 +202,8 @@ class ObservationEncoder(nn.Module):
         embed_dim: width of each feature's embedding; `out_dim = embed_dim * len(feature_shapes)`.
         rgb_backbone: "dinov2" (paper) or "cnn" (vision-encoder ablation).
         dinov2_model: HF Hub id (must be in the local cache) or local directory of a DINOv2 model.
+        dinov2_config: a stored transformers config dict of the backbone; when given, the backbone is built
+            from it with fresh weights (to be overwritten by a checkpoint's) and `dinov2_model` is not read.
         finetune_dinov2: train the DINOv2 weights too (default frozen).
         dinov2_image_size: resolution fed to DINOv2.
         state_hidden_dim, state_num_layers: state MLP size.
@@ -191,6 +218,7 @@ class ObservationEncoder(nn.Module):
         dinov2_model: str = "facebook/dinov2-small",
         finetune_dinov2: bool = False,
         dinov2_image_size: int = 224,
+        dinov2_config: Mapping | None = None,
         state_hidden_dim: int = 512,
         state_num_layers: int = 2,
         cnn_channels: int = 32,
@@ -212,7 +240,8 @@ class ObservationEncoder(nn.Module):
         self.encoders = nn.ModuleDict()
         self.dinov2 = None
         if self.rgb_keys and rgb_backbone == "dinov2":
-            self.dinov2 = Dinov2Encoder(dinov2_model, finetune_dinov2, dinov2_image_size)
+            self.dinov2 = Dinov2Encoder(dinov2_model, finetune_dinov2, dinov2_image_size,
+                                        backbone_config=dinov2_config)
         for i, (key, shape) in enumerate(self.feature_shapes.items()):
             kind = self.kinds[key]
             if kind == "state":

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
+from contextvars import ContextVar
 from importlib.resources import files
 
 import torch
@@ -40,16 +41,22 @@ from .world_model import WorldModel
 logger = logging.getLogger(__name__)
 
 STAGE_WORLD_MODEL, STAGE_PLANNER = 1, 2
+# True while `HDFlowPolicy.from_pretrained` constructs a policy whose weights it loads from a checkpoint next.
+_LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("hdflow_loading_checkpoint", default=False)
 
 
-def make_world_model(config: HDFlowConfig) -> WorldModel:
-    return WorldModel(
+def make_world_model(config: HDFlowConfig, from_checkpoint: bool = False) -> WorldModel:
+    """The world model of `config`. With `from_checkpoint` (weights are loaded next) a DINOv2 backbone is built from
+    the stored `config.dinov2_config`; otherwise its pretrained weights are loaded from `config.dinov2_path` (local
+    directory or HF cache) and their config is stored in `config.dinov2_config` for the checkpoint."""
+    world_model = WorldModel(
         {k: tuple(ft.shape) for k, ft in config.world_model_input_features.items()},
         config.action_feature.shape[0],
         use_rssm=config.use_rssm, action_conditioned=config.action_conditioned,
         stoch_vars=config.stoch_num_vars, stoch_classes=config.stoch_num_classes, deter_dim=config.deter_dim,
         hidden_dim=config.wm_hidden_dim, unimix=config.unimix, embed_dim=config.embed_dim,
         rgb_backbone=config.vision_backbone, dinov2_model=config.dinov2_path,
+        dinov2_config=config.dinov2_config if from_checkpoint else None,
         finetune_dinov2=config.finetune_vision_backbone, dinov2_image_size=config.dinov2_image_size,
         cnn_channels=config.cnn_channels, cnn_image_size=config.cnn_image_size,
         decoder_image_size=config.decoder_image_size, recon_reduction=config.recon_reduction,
@@ -59,6 +66,9 @@ def make_world_model(config: HDFlowConfig) -> WorldModel:
         idm_hidden_dim=config.idm_hidden_dim, idm_num_layers=config.idm_num_layers,
         goal_warmup_steps=config.goal_warmup_steps,
     )  # fmt: skip
+    if world_model.encoder.dinov2 is not None:
+        config.dinov2_config = world_model.encoder.dinov2.backbone_config_dict()
+    return world_model
 
 
 def _transformer_sizes(config: HDFlowConfig) -> dict:
@@ -118,7 +128,7 @@ class HDFlowPolicy(PreTrainedPolicy):
                 "stages with --policy.training_stage=both)."
             )
 
-        self.world_model = make_world_model(config)
+        self.world_model = make_world_model(config, from_checkpoint=_LOADING_CHECKPOINT.get())
         latent_dim = self.world_model.latent_dim
         self.high_level = make_high_level_planner(config, latent_dim) if config.has_high_level else None
         self.low_level = make_low_level_planner(config, latent_dim)
@@ -142,6 +152,16 @@ class HDFlowPolicy(PreTrainedPolicy):
         self._warned_untrained = False
         self._world_model_terms_logged = False  # this process has logged stage-1 terms (see _enter_planner_stage)
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's checkpoint loader. The DINOv2 backbone (if any) is built from the checkpoint's stored
+        `dinov2_config` and gets its weights from the checkpoint, so no DINOv2 weights need to be in the HF cache."""
+        token = _LOADING_CHECKPOINT.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        finally:
+            _LOADING_CHECKPOINT.reset(token)
 
     # ------------------------------------------------------------------ LeRobot contract
     def get_optim_params(self) -> list:

@@ -268,8 +268,8 @@ class WorldModel(nn.Module):
         hidden_dim: width of RSSM, decoder and state-encoder MLPs.
         unimix: uniform mixture of the categorical distributions.
         embed_dim: per-feature embedding width of the encoder.
-        rgb_backbone, dinov2_model, finetune_dinov2, dinov2_image_size, cnn_channels, cnn_image_size:
-            see `ObservationEncoder`.
+        rgb_backbone, dinov2_model, finetune_dinov2, dinov2_image_size, dinov2_config, cnn_channels,
+            cnn_image_size: see `ObservationEncoder`.
         decoder_image_size: resolution of image / depth reconstruction targets.
         recon_reduction: "sum" (log-likelihood scale) or "mean" squared error per feature.
         free_nats, kl_dyn_scale, kl_rep_scale: KL balancing (DreamerV3).
@@ -296,6 +296,7 @@ class WorldModel(nn.Module):
         dinov2_model: str = "facebook/dinov2-small",
         finetune_dinov2: bool = False,
         dinov2_image_size: int = 224,
+        dinov2_config: Mapping | None = None,
         cnn_channels: int = 32,
         cnn_image_size: int = 64,
         decoder_image_size: int = 64,
@@ -329,7 +330,8 @@ class WorldModel(nn.Module):
 
         self.encoder = ObservationEncoder(
             feature_shapes, embed_dim=embed_dim, rgb_backbone=rgb_backbone, dinov2_model=dinov2_model,
-            finetune_dinov2=finetune_dinov2, dinov2_image_size=dinov2_image_size, state_hidden_dim=hidden_dim,
+            finetune_dinov2=finetune_dinov2, dinov2_image_size=dinov2_image_size, dinov2_config=dinov2_config,
+            state_hidden_dim=hidden_dim,
             cnn_channels=cnn_channels, cnn_image_size=cnn_image_size,
         )
         self.feature_shapes = self.encoder.feature_shapes
