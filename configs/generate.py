@@ -12,7 +12,9 @@ What the files fix, and why:
 - Paper sizes: HDFlowConfig's defaults are the paper's (RSSM 32x32 + 1024, planners 4 layers x 8 heads
   x 512, 1000 diffusion steps / 100 at inference, dopri5 with 20 steps); the ``pixels_state`` configs
   add the paper's inputs: DINOv2 on the front and wrist RGB cameras plus the depth cameras
-  (``env.use_depth``; record the dataset with ``--use-depth``). Batch size 64, lr 1e-4 (paper).
+  (``env.use_depth``; record the dataset with ``--use-depth``), with stage-1 windows read through
+  LeRobot's loader (``policy.stage1_windows=loader``: video frames are decoded per window, not held in
+  memory). Batch size 64, lr 1e-4 (paper).
   The paper counts epochs (100 for the world model, 10,000 for the planners); LeRobot counts optimiser
   steps, so ``steps`` / ``policy.world_model_steps`` are our budget (100k / 50k), not the paper's.
 - ``env``: ``franka_assembly`` with the task, ``low`` randomness and the obs type, so ``env_eval_freq``
@@ -48,6 +50,7 @@ def paper_config(task: str, obs_type: str) -> dict:
     }
     if pixels:
         env["use_depth"] = True
+        policy["stage1_windows"] = "loader"
     return {
         "dataset": {"repo_id": f"local/{name}", "root": f"data/{name}"},
         "env": env,
@@ -56,7 +59,7 @@ def paper_config(task: str, obs_type: str) -> dict:
         "seed": 1000,
         "steps": 100_000,
         "batch_size": 64,
-        # Image datasets decode video frames: worth worker processes. State datasets load faster in-process.
+        # Video datasets decode frames: worth worker processes. State windows come from memory (in-process).
         "num_workers": 4 if pixels else 0,
         "log_freq": 200,
         "save_freq": 10_000,

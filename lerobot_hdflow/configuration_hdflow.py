@@ -19,6 +19,7 @@ VALID_LOW_LEVEL_SOURCES = ("gaussian", "held_start")
 VALID_PROJECTION_LOSSES = ("tweedie", "sample")
 VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
 VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
+VALID_STAGE1_WINDOWS = ("memory", "loader")
 
 # Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
 # each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
@@ -115,6 +116,11 @@ class HDFlowConfig(PreTrainedConfig):
     sequence_length: int = 32
     # A far-future observation index: LeRobot clamps it to the episode's last frame, which is the goal.
     goal_offset: int = 100_000
+    # Where stage-1 windows come from: "memory" (cut by the policy from the normalised dataset held in
+    # memory, from each sample's `index`; several times faster; datasets without videos) or "loader"
+    # (LeRobot's loader, through observation_delta_indices; needed for video datasets). Chosen by flag,
+    # not by the dataset: lerobot-train asks for the delta indices before the policy sees any feature.
+    stage1_windows: str = "memory"
     contrastive_projection_dim: int = 128
     contrastive_temperature: float = 0.1
     idm_hidden_dim: int = 512
@@ -191,6 +197,7 @@ class HDFlowConfig(PreTrainedConfig):
             "projection_loss": (self.projection_loss, VALID_PROJECTION_LOSSES),
             "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
             "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
+            "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
         }
         for name, (value, valid) in choices.items():
             if value not in valid:
@@ -336,17 +343,22 @@ class HDFlowConfig(PreTrainedConfig):
 
     # ----- LeRobot contract -----
     @property
+    def stage1_windows_from_memory(self) -> bool:
+        return self.stage1_windows == "memory"
+
+    @property
     def observation_delta_indices(self) -> list | None:
         # A window of `sequence_length` frames for the RSSM, plus one far-future index that LeRobot clamps
         # to the episode's final frame: the goal observation of stage 1's contrastive loss. Stage 2 draws
-        # its batches from the static latent dataset, so a planner-only run loads single frames (cheap).
-        if self.training_stage == "planner":
+        # its batches from the static latent dataset, and windows from memory need only each sample's
+        # `index`, so those runs load single frames (cheap).
+        if self.training_stage == "planner" or self.stage1_windows_from_memory:
             return None
         return list(range(self.sequence_length)) + [self.goal_offset]
 
     @property
     def action_delta_indices(self) -> list | None:
-        if self.training_stage == "planner":
+        if self.training_stage == "planner" or self.stage1_windows_from_memory:
             return None
         return list(range(self.sequence_length))
 

@@ -109,6 +109,74 @@ def check_training_data(dataset_meta, config) -> Tensor:
     return success
 
 
+def check_finite(frames: dict[str, Tensor], where: str) -> None:
+    for key, value in frames.items():
+        if not torch.isfinite(value).all():
+            raise ValueError(f"Feature '{key}' of {where} contains NaN or infinite values: clean or drop those "
+                             "frames before training.")
+
+
+def check_no_videos(dataset_meta, keys: list[str]) -> None:
+    videos = [k for k in keys if dataset_meta.features[k]["dtype"] == "video"]
+    if videos:
+        raise ValueError(
+            f"Features {videos} are stored as videos, which stage-1 windows from memory cannot hold (every "
+            "frame decoded). Pass --policy.stage1_windows=loader to read windows through LeRobot's loader."
+        )
+
+
+@dataclass
+class EpisodeFrames:
+    """Every frame of a dataset without videos, normalised as the preprocessor does it, held in memory.
+
+    Stage 1 cuts its training windows from here (`windows`) instead of asking LeRobot's loader for
+    `sequence_length + 1` frames per sample, which costs about as much as the update itself; the loader
+    then only yields single frames whose `index` says where each window starts. Stage 2 filters the same
+    frames through the frozen world model. frames: key -> (N, ...) in dataset index order; episode_from,
+    episode_to: (N,) the first and one-past-last index of each frame's episode.
+    """
+
+    frames: dict[str, Tensor]
+    episode_from: Tensor
+    episode_to: Tensor
+
+    @classmethod
+    def load(cls, config, dataset_meta, dataset_stats, keys: list[str]) -> "EpisodeFrames":
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        check_no_videos(dataset_meta, keys)
+        # Through the dataset's own transform, so images arrive as LeRobot's float CHW tensors in [0, 1].
+        columns = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root).hf_dataset.select_columns(
+            [*keys, "index", "episode_index"])[:]
+        index = torch.stack(columns["index"]).long()
+        if not torch.equal(index, torch.arange(len(index))):
+            raise ValueError("The dataset's `index` column is not 0..N-1 in storage order; re-record or "
+                             "re-export it, or use --policy.stage1_windows=loader.")
+        normalizer = make_observation_normalizer(config, dataset_stats)
+        normalized = normalizer({k: torch.stack(columns[k]).float() for k in keys})
+        frames = {k: normalized[k] for k in keys}
+        check_finite(frames, "the training dataset")
+        episodes = dataset_meta.episodes
+        ep_from = torch.as_tensor(episodes["dataset_from_index"]).long()
+        ep_to = torch.as_tensor(episodes["dataset_to_index"]).long()
+        episode = torch.stack(columns["episode_index"]).long()
+        return cls(frames, ep_from[episode], ep_to[episode])
+
+    def episode(self, ep_from: int, ep_to: int) -> dict[str, Tensor]:
+        return {k: v[ep_from:ep_to] for k, v in self.frames.items()}
+
+    def windows(self, start: Tensor, steps: int) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """Frames start .. start + steps - 1 of each start's episode, as LeRobot's loader gives them:
+        (frames key -> (B, steps, ...), pad (B, steps) bool for steps past the episode's end (clamped to its
+        last frame), last (B,) index of the episode's final frame)."""
+        start = start.long().cpu()
+        last = self.episode_to[start] - 1
+        times = start[:, None] + torch.arange(steps)
+        pad = times > last[:, None]
+        times = torch.minimum(times, last[:, None])
+        return {k: v[times] for k, v in self.frames.items()}, pad, last
+
+
 def _read_episode(dataset, ep_from: int, ep_to: int, keys: list[str]) -> dict[str, Tensor]:
     """All frames [ep_from, ep_to) of `keys` as (T, ...) tensors, READ_WINDOW frames per access."""
     chunks: dict[str, list[Tensor]] = {k: [] for k in keys}
@@ -201,20 +269,29 @@ class LatentDataset:
         return self.plans(episodes[pick], t0[pick])[0]
 
 
+def training_keys(config) -> list[str]:
+    """The features stage 1 and stage 2 read from the dataset: observations, goal observations, action."""
+    return list(config.world_model_input_features) + list(config.goal_features) + [ACTION]
+
+
 @torch.no_grad()
-def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, device) -> LatentDataset:
-    """Filter every episode of the dataset through the frozen `world_model` (see the module docstring)."""
+def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, device,
+                         episode_frames: EpisodeFrames | None = None) -> LatentDataset:
+    """Filter every episode of the dataset through the frozen `world_model` (see the module docstring).
+
+    The episodes come from `episode_frames` when stage 1 already holds them in memory, else they are read
+    (and normalised) episode by episode, which also works for video datasets."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     check_success_flags(dataset_meta, config.success_key)
     obs_keys = list(config.world_model_input_features)
     goal_keys = config.goal_features  # goal key -> world-model key
+    read_keys = training_keys(config)
     window = [i / dataset_meta.fps for i in range(READ_WINDOW)]
-    read_keys = obs_keys + list(goal_keys) + [ACTION]
     dataset = LeRobotDataset(
         dataset_meta.repo_id,
         root=dataset_meta.root,
-        delta_timestamps={k: window for k in read_keys},
+        delta_timestamps=None if episode_frames is not None else {k: window for k in read_keys},
     )
     normalizer = make_observation_normalizer(config, dataset_stats)
     segment_length = config.subgoal_interval
@@ -232,11 +309,12 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
             skipped += 1
             continue
         first = flags[ep_from]
-        frames = _read_episode(dataset, ep_from, ep_to, read_keys)
-        frames = normalizer({k: frames[k] for k in read_keys})
-        for key in read_keys:
-            if not torch.isfinite(frames[key]).all():
-                raise ValueError(f"Feature '{key}' of episode {ep} contains NaN or infinite values.")
+        if episode_frames is not None:
+            frames = episode_frames.episode(ep_from, ep_to)
+        else:
+            normalized = normalizer(_read_episode(dataset, ep_from, ep_to, read_keys))
+            frames = {k: normalized[k] for k in read_keys}
+            check_finite(frames, f"episode {ep}")
         obs = {k: frames[k][None].to(device) for k in obs_keys}
         states = world_model.observe(obs, frames[ACTION][None].to(device))
         latents.append(world_model.latent(states)[0])

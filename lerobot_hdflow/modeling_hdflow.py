@@ -33,7 +33,14 @@ from lerobot.utils.constants import ACTION
 from .configuration_hdflow import HDFlowConfig
 from .energy_model import EnergyModel, energy_contrastive_loss
 from .high_level_planner import HighLevelPlanner
-from .latent_dataset import LatentDataset, build_latent_dataset, check_training_data
+from .latent_dataset import (
+    EpisodeFrames,
+    LatentDataset,
+    build_latent_dataset,
+    check_no_videos,
+    check_training_data,
+    training_keys,
+)
 from .low_level_planner import LowLevelPlanner
 from .manifold_projection import ManifoldProjector
 from .world_model import WorldModel
@@ -121,6 +128,8 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.dataset_meta = dataset_meta
         # Per-episode success flags of the training dataset (None without one, e.g. in lerobot-eval).
         self._success_table = None if dataset_meta is None else check_training_data(dataset_meta, config)
+        if dataset_meta is not None and config.stage1_windows_from_memory and config.training_stage != "planner":
+            check_no_videos(dataset_meta, training_keys(config))
         if dataset_meta is not None and config.training_stage == "planner" and config.pretrained_path is None:
             raise ValueError(
                 "training_stage='planner' trains the planners on a frozen, already trained world model: give the "
@@ -151,6 +160,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         self._latent_data: LatentDataset | None = None
         self._warned_untrained = False
         self._world_model_terms_logged = False  # this process has logged stage-1 terms (see _enter_planner_stage)
+        self._episode_frames: EpisodeFrames | None = None  # stage-1 windows from memory
         self.reset()
 
     @classmethod
@@ -207,10 +217,28 @@ class HDFlowPolicy(PreTrainedPolicy):
         for key in obs_keys:
             if key not in batch:
                 raise KeyError(f"The batch has no '{key}', an input feature of this policy.")
+            shape = tuple(cfg.world_model_input_features[key].shape)
+            if tuple(batch[key].shape[-len(shape):]) != shape:
+                raise ValueError(f"'{key}' has shape {tuple(batch[key].shape)}; this policy's feature is {shape} "
+                                 "per frame. Train on a dataset with the features the config names.")
+        feature_dims = len(cfg.world_model_input_features[obs_keys[0]].shape)
+        if batch[obs_keys[0]].dim() == feature_dims + 1:  # single frames: windows from memory
+            obs_seq, actions, pad_mask, goal_obs = self._windows_from_memory(batch)
+        else:
+            obs_seq, actions, pad_mask, goal_obs = self._windows_from_batch(batch)
+        success = self._episode_success(batch)
+        return self.world_model.loss(obs_seq, actions, pad_mask, goal_obs, success)
+
+    def _windows_from_batch(self, batch: Mapping[str, Tensor]) -> tuple[dict, Tensor, Tensor, dict]:
+        """(obs_seq, actions, pad_mask, goal_obs) of LeRobot's windowed batch (observation_delta_indices)."""
+        cfg = self.config
+        obs_keys, steps = list(cfg.world_model_input_features), cfg.sequence_length
+        for key in obs_keys:
             if batch[key].dim() < 2 or batch[key].shape[1] != steps + 1:
                 raise ValueError(
                     f"'{key}' has shape {tuple(batch[key].shape)}; stage 1 expects (B, sequence_length + 1 = "
-                    f"{steps + 1}, ...) windows from LeRobot's loader (observation_delta_indices)."
+                    f"{steps + 1}, ...) windows from LeRobot's loader (observation_delta_indices), or single "
+                    "frames with their `index` (stage1_windows=memory)."
                 )
         obs_seq = {k: batch[k][:, :steps] for k in obs_keys}
         if cfg.goal_features:
@@ -224,8 +252,31 @@ class HDFlowPolicy(PreTrainedPolicy):
             pad_mask = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
         else:
             pad_mask = pad_mask[:, :steps].bool()
-        success = self._episode_success(batch)
-        return self.world_model.loss(obs_seq, actions, pad_mask, goal_obs, success)
+        return obs_seq, actions, pad_mask, goal_obs
+
+    def _windows_from_memory(self, batch: Mapping[str, Tensor]) -> tuple[dict, Tensor, Tensor, dict]:
+        """The stage-1 windows starting at the batch's frames, cut from the dataset held in memory."""
+        cfg = self.config
+        if "index" not in batch:
+            raise KeyError(
+                "Stage 1 got single frames without their dataset `index`: windows from memory start at each "
+                "sample's index. Pass LeRobot's batches unchanged, or use --policy.stage1_windows=loader."
+            )
+        if self._episode_frames is None:
+            if self.dataset_meta is None:
+                raise RuntimeError("Stage-1 windows from memory need the training dataset (`dataset_meta`, "
+                                   "which lerobot-train passes through make_policy).")
+            self._episode_frames = EpisodeFrames.load(cfg, self.dataset_meta, self.dataset_stats,
+                                                      training_keys(cfg))
+        device = batch["index"].device
+        frames, pad, last = self._episode_frames.windows(batch["index"].reshape(-1), cfg.sequence_length)
+        obs_keys = list(cfg.world_model_input_features)
+        obs_seq = {k: frames[k].to(device) for k in obs_keys}
+        if cfg.goal_features:
+            goal_obs = {target: frames[key][:, 0].to(device) for key, target in cfg.goal_features.items()}
+        else:
+            goal_obs = {k: self._episode_frames.frames[k][last].to(device) for k in obs_keys}
+        return obs_seq, frames[ACTION].to(device), pad.to(device), goal_obs
 
     def _episode_success(self, batch: Mapping[str, Tensor]) -> Tensor:
         """(B,) bool success flags: the batch's own `success_key` when present (raw dataset batches), else
@@ -266,7 +317,8 @@ class HDFlowPolicy(PreTrainedPolicy):
                 "terms (wm, recon, kl, idm, contrastive, ...) it has seen and prints them as 0.000 from here on: "
                 "they are not computed in stage 2."
             )
-        data = build_latent_dataset(self.world_model, self.config, self.dataset_meta, self.dataset_stats, device)
+        data = build_latent_dataset(self.world_model, self.config, self.dataset_meta, self.dataset_stats, device,
+                                    episode_frames=self._episode_frames)
         tasks = [str(t) for t in self.dataset_meta.tasks.index]
         if len(tasks) < data.task_goals.shape[0]:
             raise ValueError(f"The dataset's task table lists {len(tasks)} tasks but episodes use "

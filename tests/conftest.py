@@ -56,6 +56,7 @@ def write_point_dataset(
     video: bool = False,
     with_success_key: bool = True,
     with_goal_keys: bool = False,
+    nan_state_at: int | None = None,
     seed: int = 0,
 ) -> TinyDataset:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -92,8 +93,11 @@ def write_point_dataset(
             if not success and t >= stall_at:
                 command = -0.05 * np.sign(to_goal)  # failures stall, then drift away from the goal
             action = np.concatenate([command / 0.2, 0.1 * rng.standard_normal(ACTION_DIM - 2)]).astype(np.float32)
+            state = np.concatenate([pos, vel]).astype(np.float32)
+            if nan_state_at == t and episode == 0:
+                state[1] = np.nan
             frame = {
-                "observation.state": np.concatenate([pos, vel]).astype(np.float32),
+                "observation.state": state,
                 "observation.environment_state": GOAL.copy(),
                 "action": action,
                 "task": TASK,

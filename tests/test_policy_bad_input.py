@@ -45,11 +45,19 @@ def test_no_episode_long_enough_is_an_error(dataset_factory):
 
 
 def test_nan_observation_is_reported_with_its_key(point_dataset):
-    policy, pre, _, _ = make_tiny(point_dataset)
+    policy, pre, _, _ = make_tiny(point_dataset, stage1_windows="loader")
     batch = pre(next(training_batches(point_dataset, policy.config)))
     batch["observation.state"][0, 0, 1] = float("nan")
     with pytest.raises(ValueError, match=r"observation.state.*NaN"):
         policy.forward(batch)
+
+
+def test_nan_in_the_dataset_is_reported_with_its_key_when_windows_come_from_memory(dataset_factory):
+    data = dataset_factory("nan_state", num_success=2, num_failed=1, nan_state_at=5)
+    policy, pre, _, _ = make_tiny(data)
+    assert policy.config.stage1_windows_from_memory
+    with pytest.raises(ValueError, match=r"observation.state.*NaN"):
+        policy.forward(pre(next(training_batches(data, policy.config))))
 
 
 def test_mis_shaped_feature_is_reported(point_dataset):

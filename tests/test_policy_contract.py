@@ -124,7 +124,7 @@ def test_variant_switches_resolve_from_the_variant():
 
 def test_stage_one_windows_end_with_the_goal_frame(point_dataset):
     """The extra far-future index is clamped by LeRobot to the episode's last frame (the goal)."""
-    config = HDFlowConfig(**TINY_POLICY_KWARGS)
+    config = HDFlowConfig(**TINY_POLICY_KWARGS, stage1_windows="loader")
     meta = data_meta(point_dataset)
     data = LeRobotDataset(point_dataset.repo_id, root=point_dataset.root,
                           delta_timestamps=resolve_delta_timestamps(config, meta))
@@ -135,6 +135,29 @@ def test_stage_one_windows_end_with_the_goal_frame(point_dataset):
     assert torch.equal(item["observation.state"][-1], last)
     assert item["observation.state_is_pad"][-1]
     assert not item["observation.state_is_pad"][: config.sequence_length].any()
+
+
+def test_stage_one_windows_from_memory_equal_the_loaders_windows(point_dataset):
+    """Windows cut from the in-memory dataset (single-frame batches + `index`) are LeRobot's windows:
+    same normalised frames, actions, padding and goal frame, also for windows running past an episode end."""
+    policy, pre, _, meta = make_tiny(point_dataset, stage1_windows="loader")
+    assert policy.config.observation_delta_indices is not None
+    assert HDFlowConfig(**TINY_POLICY_KWARGS).observation_delta_indices is None  # the default: memory
+    loader = LeRobotDataset(point_dataset.repo_id, root=point_dataset.root,
+                            delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    single = LeRobotDataset(point_dataset.repo_id, root=point_dataset.root)
+    length = point_dataset.episode_length
+    indices = [0, 3, length - 2, length + 1, 2 * length - 1]  # starts near and at episode ends
+    collate = torch.utils.data.default_collate
+    from_batch = policy._windows_from_batch(pre(collate([loader[i] for i in indices])))
+    from_memory = policy._windows_from_memory(pre(collate([single[i] for i in indices])))
+    (obs_b, act_b, pad_b, goal_b), (obs_m, act_m, pad_m, goal_m) = from_batch, from_memory
+    assert pad_b.any() and torch.equal(pad_b, pad_m)
+    valid = ~pad_b
+    for key in obs_b:
+        torch.testing.assert_close(obs_m[key][valid], obs_b[key][valid])
+        torch.testing.assert_close(goal_m[key], goal_b[key])
+    torch.testing.assert_close(act_m[valid], act_b[valid])
 
 
 def test_training_runs_both_stages_and_logs_every_term(trained):

@@ -59,3 +59,27 @@ def test_plans_segments_and_goals_index_the_filtered_episodes(point_dataset):
 def test_medoid_is_the_most_central_point():
     points = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.4, 0.1], [5.0, 5.0]])
     assert torch.equal(medoid(points), points[2])
+
+
+def test_latents_from_frames_in_memory_equal_latents_read_episode_by_episode(point_dataset):
+    from lerobot_hdflow.latent_dataset import EpisodeFrames, training_keys
+
+    meta = LeRobotDatasetMetadata(point_dataset.repo_id, root=point_dataset.root)
+    config = HDFlowConfig(**TINY_POLICY_KWARGS)
+    policy = make_policy(config, ds_meta=meta).eval()
+    frames = EpisodeFrames.load(config, meta, meta.stats, training_keys(config))
+    streamed = build_latent_dataset(policy.world_model, config, meta, meta.stats, "cpu")
+    in_memory = build_latent_dataset(policy.world_model, config, meta, meta.stats, "cpu", episode_frames=frames)
+    torch.testing.assert_close(in_memory.latents, streamed.latents)
+    torch.testing.assert_close(in_memory.goals, streamed.goals)
+
+
+def test_video_dataset_needs_loader_windows_with_a_clear_error(dataset_factory):
+    import pytest
+
+    data = dataset_factory("video_windows", with_image=True, video=True, num_success=2, num_failed=1)
+    meta = LeRobotDatasetMetadata(data.repo_id, root=data.root)
+    with pytest.raises(ValueError, match=r"videos.*--policy\.stage1_windows=loader"):
+        make_policy(HDFlowConfig(**TINY_POLICY_KWARGS), ds_meta=meta)
+    policy = make_policy(HDFlowConfig(**TINY_POLICY_KWARGS, stage1_windows="loader"), ds_meta=meta)
+    assert policy.config.observation_delta_indices is not None
