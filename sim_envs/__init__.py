@@ -21,6 +21,7 @@ ENTRY_POINT = "sim_envs.env:FrankaAssemblyEnv"
 GYM_IDS = {
     "one_leg": "sim_envs/OneLeg-v0",
     "lamp": "sim_envs/Lamp-v0",
+    "round_table": "sim_envs/RoundTable-v0",
 }
 
 

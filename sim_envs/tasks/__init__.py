@@ -3,8 +3,13 @@
 from sim_envs.tasks.base import AssemblyTask
 from sim_envs.tasks.lamp import LampTask
 from sim_envs.tasks.one_leg import OneLegTask
+from sim_envs.tasks.round_table import RoundTableTask
 
-TASKS: dict[str, type[AssemblyTask]] = {OneLegTask.name: OneLegTask, LampTask.name: LampTask}
+TASKS: dict[str, type[AssemblyTask]] = {
+    OneLegTask.name: OneLegTask,
+    LampTask.name: LampTask,
+    RoundTableTask.name: RoundTableTask,
+}
 
 
 def make_task(name: str) -> AssemblyTask:
