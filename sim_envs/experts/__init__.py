@@ -3,8 +3,9 @@
 from sim_envs.experts.base import FAILURE_MODES, Expert
 from sim_envs.experts.lamp import LampExpert
 from sim_envs.experts.one_leg import OneLegExpert
+from sim_envs.experts.round_table import RoundTableExpert
 
-EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert, "lamp": LampExpert}
+EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert, "lamp": LampExpert, "round_table": RoundTableExpert}
 
 
 def make_expert(env, failure_mode: str | None = None, seed: int | None = None) -> Expert:
