@@ -32,14 +32,18 @@ from __future__ import annotations
 import numpy as np
 
 from sim_envs.tasks.base import (
+    FIXTURE_BACK_X,
+    FIXTURE_LEFT_Y,
+    FIXTURE_RIGHT_Y,
     ORIENTATION_COSINE,
     POSITION_TOLERANCE,
     AssemblyTask,
     ScrewThread,
     body_axis,
+    fixture_mjcf,
+    furniture_default_mjcf,
+    round_foot_mjcf,
 )
-from sim_envs.tasks.lamp import THREAD_SOLIMP, fixture_mjcf
-from sim_envs.tasks.one_leg import FIXTURE_BACK_X, FIXTURE_LEFT_Y, FIXTURE_RIGHT_Y
 
 # round_table_top: body origin at the disc's centre
 TOP_RADIUS = 0.08
@@ -61,15 +65,15 @@ HUB_RADIUS = 0.02
 HUB_HEIGHT = 0.03
 BASE_TOP = HUB_HEIGHT  # hub top above the base origin
 
-# Collision bits (contype, conaffinity): the table is 1 / 3, the robot 2 / 1, the fixture walls 4 / 6
-# and the threads' follower floors 1 / 3. Each round part has a solid cylinder for the robot, the walls
-# and the other disc (DISC_BITS), which the leg must not touch (it would fill the hole), and boxes around
-# its square hole for the leg (HOLE_BITS). MuJoCo's plane-cylinder collider sporadically reports a
-# contact as deep as the radius for wide upright cylinders, so invisible box soles (SOLE_BITS: table
-# only, never the leg) carry the discs on the table.
+# Collision bits (contype, conaffinity): the table is 1 / 3, the robot 2 / 1 and the threads' follower
+# floors 1 / 3. Each round part has a solid cylinder for the robot, the walls and the other disc
+# (DISC_BITS), which the leg must not touch (it would fill the hole), and boxes around its square hole
+# for the leg (HOLE_BITS). The discs rest on the table on invisible box soles (the parts' default bits,
+# SOLE_BITS: the table, never the leg; see tasks.base.round_foot_mjcf).
 DISC_BITS = (16, 22)  # robot, walls, each other -- not the table, not the leg
 HOLE_BITS = (8, 8)  # the leg
 SOLE_BITS = (2, 0)  # the table (and walls, the other disc)
+WALL_BITS = (4, 6)  # robot, discs, leg
 LEG_BITS = (9, 12)  # table, robot, walls, hole boxes, follower floors
 CEILING_BITS = (8, 9)  # the socket's ceiling: the leg and the stud's seat
 
@@ -149,7 +153,6 @@ class RoundTableTask(AssemblyTask):
             for c, s in disc_with_hole_boxes(TOP_RADIUS, HOLE_HALF, -TOP_HALF_THICKNESS + BOTTOM_PLATE, TOP_HALF_THICKNESS)
         )
         top_plate = _box((0, 0, -TOP_HALF_THICKNESS + BOTTOM_PLATE / 2), (HOLE_HALF, HOLE_HALF, BOTTOM_PLATE / 2), HOLE_BITS, hole_material)
-        top_sole_half = TOP_RADIUS / np.sqrt(2) - 1e-4
         base_material = 'material="base_mat" mass="0" group="3"'
         base_boxes = "\n".join(
             _box(c, s, HOLE_BITS, base_material)
@@ -170,20 +173,14 @@ class RoundTableTask(AssemblyTask):
     <material name="leg_mat" rgba="0.7 0.55 0.4 1"/>
     <material name="base_mat" rgba="0.45 0.32 0.22 1"/>
     <material name="stud_mat" rgba="0.65 0.65 0.68 1"/>
-    <material name="fixture_mat" rgba="0.25 0.3 0.4 1"/>
   </asset>
-  <default>
-    <default class="round_table">
-      <geom friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-  </default>
+  {furniture_default_mjcf("round_table", *SOLE_BITS)}
   <worldbody>
-    {fixture_mjcf()}
+    {fixture_mjcf(*WALL_BITS)}
     <body name="round_table_top" pos="{TABLETOP_NOMINAL[0]} {TABLETOP_NOMINAL[1]} {TOP_HALF_THICKNESS}" childclass="round_table">
       <freejoint name="round_table_top_free"/>
       <inertial pos="0 0 0" mass="0.4" diaginertia="6.5e-4 6.5e-4 1.28e-3"/>
-      <geom name="tabletop_disc" type="cylinder" size="{TOP_RADIUS} {TOP_HALF_THICKNESS}" material="round_wood" contype="{DISC_BITS[0]}" conaffinity="{DISC_BITS[1]}"/>
-      <geom name="tabletop_sole" type="box" pos="0 0 {-TOP_HALF_THICKNESS + 0.001}" size="{top_sole_half} {top_sole_half} 0.001" contype="{SOLE_BITS[0]}" conaffinity="{SOLE_BITS[1]}" group="3" rgba="0 0 0 0"/>
+      {round_foot_mjcf("tabletop_disc", TOP_RADIUS, TOP_HALF_THICKNESS, *DISC_BITS, 'material="round_wood"')}
       {top_boxes}
       {top_plate}
       {self.leg_thread.mjcf_body()}
@@ -214,14 +211,11 @@ class RoundTableTask(AssemblyTask):
         super().bind(model, data)
         for t in self.threads:
             t.bind(model, data)
-            # Near-hard impedance keeps the threads' helix and weld within ~0.5 mm (see tasks.lamp).
-            for eq in (model.equality(f"{t.name}_helix").id, t.weld):
-                model.eq_solimp[eq] = THREAD_SOLIMP
             # A hard end stop: with the default limit softness a 0.05 Nm turn drove the thread 2.5 mm
-            # past its travel, out of the seated tolerance.
+            # past its travel, out of the seated tolerance (0.6 mm with this one).
             slide = model.joint(f"{t.name}_slide").id
             model.jnt_solref[slide] = (0.004, 1.0)
-            model.jnt_solimp[slide] = THREAD_SOLIMP
+            model.jnt_solimp[slide] = t.solimp
         self.top_body, self.leg_body, self.base_body = self.part_bodies
         self.leg_geoms = self.body_geoms(self.leg_body)
         self.base_geoms = self.body_geoms(self.base_body)
