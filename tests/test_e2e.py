@@ -41,7 +41,7 @@ def recorded(tmp_path_factory) -> Path:
     output = run([sys.executable, "-m", "sim_envs.record", "--task", "one_leg", "--randomness", "low",
                   "--obs-type", "state", "--successes", "2", "--failures", "1", "--root", str(root),
                   "--repo-id", "local/one_leg_low_mini", "--seed", "0", "--num-workers", "1",
-                  "--max-episode-steps", "260"])
+                  "--max-episode-steps", "400"])
     assert "3 episodes (2 successful, 1 failed)" in output, output[-2000:]
     return root
 
