@@ -154,9 +154,10 @@ class HDFlowConfig(PreTrainedConfig):
     projection_window: tuple[float, float] = (1 / 3, 2 / 3)
     manifold_bank_size: int = 512
     projection_loss: str = "tweedie"
-    # "guided_sample": Tweedie estimate of the guided sample at level l-1 (literal, one extra network call per
-    # projected step); "reverse_step": reuse the step's own noise prediction (free, an approximation).
-    projection_denoiser: str = "guided_sample"
+    # Tweedie estimate that picks the projection's neighbours: "reverse_step" reuses the step's own noise prediction
+    # (default: free; the estimate only selects neighbours), "guided_sample" is the printed formula (one extra
+    # network call per projected step). See high_level_planner.py.
+    projection_denoiser: str = "reverse_step"
     ode_solver: str = "dopri5"
     ode_steps: int = 20
     ode_rtol: float = 1e-3

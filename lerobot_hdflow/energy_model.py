@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_hdflow.networks import ContextTransformer
+from lerobot_hdflow.networks import Conditioning, ContextTransformer
 
 
 class EnergyModel(nn.Module):
@@ -34,13 +34,25 @@ class EnergyModel(nn.Module):
         )
         self.head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, 1))
 
-    def forward(self, subgoals: Tensor, subgoal_mask: Tensor | None, z_start: Tensor, z_goal: Tensor) -> Tensor:
+    def condition(self, z_start: Tensor, z_goal: Tensor) -> Conditioning:
+        """The context's share of the forward, computed once for many energies (e.g. a guided sampling chain)."""
+        return self.backbone.condition(torch.stack([z_start, z_goal], dim=1))
+
+    def forward(
+        self,
+        subgoals: Tensor,
+        subgoal_mask: Tensor | None,
+        z_start: Tensor | None = None,
+        z_goal: Tensor | None = None,
+        conditioning: Conditioning | None = None,
+    ) -> Tensor:
         """subgoals (B,K,D), subgoal_mask (B,K) bool (True = real subgoal) or None, z_start/z_goal
-        (B,D) -> energy (B,)."""
+        (B,D) (or their precomputed ``conditioning``, see ``condition``) -> energy (B,)."""
         if subgoals.dim() != 3 or subgoals.shape[-1] != self.latent_dim:
             raise ValueError(f"subgoals must be (B, K, {self.latent_dim}), got {tuple(subgoals.shape)}.")
-        context = torch.stack([z_start, z_goal], dim=1)
-        hidden = self.backbone(subgoals, context, mask=subgoal_mask)
+        if conditioning is None:
+            conditioning = self.condition(z_start, z_goal)
+        hidden = self.backbone(subgoals, mask=subgoal_mask, conditioning=conditioning)
         if subgoal_mask is None:
             pooled = hidden.mean(dim=1)
         else:

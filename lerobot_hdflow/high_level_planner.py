@@ -8,7 +8,17 @@ two-step manifold-aware EBM guidance of the paper at inference:
     the noisy z_l, as printed.
   Step 2 (manifold projection): z_{l-1} = P(z_temp), see ManifoldProjector, on the steps
     l in [L/3, 2L/3] of the L inference steps (the middle third; the interval is symmetric, so
-    counting l up or down gives the same steps).
+    counting l up or down gives the same steps). The Tweedie estimate of the clean plan that picks
+    the k nearest successful sequences (``projection_denoiser``):
+    "reverse_step" (default): the estimate the reverse step itself is built on,
+      x0_hat = (z_l - sqrt(1 - abar_l) eps_cfg(z_l)) / sqrt(abar_l), from the step's own CFG noise
+      prediction. The estimate only selects which neighbours span the local subspace (paper-notes
+      item 4; it never enters the projected sample, which is P(z_temp) with the noised neighbours'
+      mean and basis), and this is the same posterior-mean estimate of the clean plan one respaced
+      step earlier, so it costs no network call.
+    "guided_sample" (the printed formula): x0_hat = (z_temp - sqrt(1 - abar_{l-1}) eps(z_temp, l-1, c))
+      / sqrt(abar_{l-1}), one extra conditional denoiser call on each projected step (a third of the
+      steps; measured in benchmarks/planning_latency.py as the hdflow-literal variant).
 generator="flow" (the paper's hf ablation): rectified flow over the subgoal sequence with the
 same CFG on the velocity; EBM guidance and projection are not defined for it and raise.
 """
@@ -19,11 +29,21 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_hdflow.diffusion import DDPMSchedule, ddpm_reverse_loop, q_sample, tweedie_at_level, tweedie_estimate
-from lerobot_hdflow.networks import SequenceDenoiser, masked_mse
+from lerobot_hdflow.energy_model import EnergyModel
+from lerobot_hdflow.networks import Conditioning, SequenceDenoiser, masked_mse
 from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
 
 GENERATORS = ("diffusion", "flow")
 FLOW_TIME_SCALE = 1000.0  # flow time u in [0, 1] is embedded like a diffusion timestep in [0, 1000]
+
+
+def _energy_function(energy_model, subgoal_mask: Tensor | None, z_start: Tensor, z_goal: Tensor):
+    """x -> energy (B,) along one sampling chain: an EnergyModel with its context conditioning computed once,
+    or any callable ``f(subgoals, mask, z_start, z_goal)``."""
+    if isinstance(energy_model, EnergyModel):
+        conditioning = energy_model.condition(z_start, z_goal)
+        return lambda x: energy_model(x, subgoal_mask, conditioning=conditioning)
+    return lambda x: energy_model(x, subgoal_mask, z_start, z_goal)
 
 
 def projection_step_flags(num_inference_steps: int, window: tuple[float, float]) -> list[bool]:
@@ -39,9 +59,9 @@ class HighLevelPlanner(nn.Module):
         generator "diffusion" | "flow"; DiT size; DDPM schedule (1000 linear-beta train steps,
         100 respaced inference steps); cfg_dropout (context dropped in training), cfg_scale w;
         ebm_scale w_ebm; projection_window (fractions of the inference steps that project);
-        projection_denoiser: "guided_sample" (literal: Tweedie of z_temp at level l-1, one extra
-        conditional network call per projected step) or "reverse_step" (reuse this step's CFG
-        noise prediction at z_l: free, an approximation); projection_loss_source: "tweedie" (cheap
+        projection_denoiser: "reverse_step" (default: reuse this step's CFG noise prediction at z_l,
+        free) or "guided_sample" (the printed formula: Tweedie of z_temp at level l-1, one extra
+        conditional network call per projected step), see the module docstring; projection_loss_source: "tweedie" (cheap
         one-step Tweedie estimate of the noised training sample, default; paper-notes item 5) or
         "sample" (differentiable full sampling chain without guidance: expensive);
         flow_ode_* (solver, steps, dopri5 tolerances and evaluation cap) for generator="flow".
@@ -65,7 +85,7 @@ class HighLevelPlanner(nn.Module):
         cfg_scale: float = 2.0,
         ebm_scale: float = 0.1,
         projection_window: tuple[float, float] = (1 / 3, 2 / 3),
-        projection_denoiser: str = "guided_sample",
+        projection_denoiser: str = "reverse_step",
         projection_loss_source: str = "tweedie",
         flow_ode_method: str = "dopri5",
         flow_ode_steps: int = 20,
@@ -167,9 +187,9 @@ class HighLevelPlanner(nn.Module):
         return loss, extras
 
     # ------------------------------------------------------------------ sampling
-    def _guided_prediction(self, x: Tensor, timestep: Tensor, context2: Tensor, drop2: Tensor, mask2, cfg_scale: float) -> Tensor:
-        """CFG prediction from ONE batched forward over [conditional ; unconditional]."""
-        out = self.denoiser(torch.cat([x, x]), timestep, context2, mask2, drop2)
+    def _guided_prediction(self, x: Tensor, conditioning: Conditioning, mask2: Tensor | None, cfg_scale: float) -> Tensor:
+        """CFG prediction from ONE batched forward over [conditional ; unconditional] (conditioning of both halves)."""
+        out = self.denoiser(torch.cat([x, x]), mask=mask2, conditioning=conditioning)
         cond, uncond = out.chunk(2)
         if cfg_scale == 1.0:
             return cond
@@ -189,11 +209,12 @@ class HighLevelPlanner(nn.Module):
     ) -> Tensor:
         """Sample subgoals (B, K, D) for context (z_start, z_goal) (B, D); padded slots are zero.
 
-        ``energy_model(subgoals, mask, z_start, z_goal) -> (B,)`` enables EBM guidance (scale
-        ``ebm_scale``, default the constructor's), ``projector`` (a ManifoldProjector) enables
-        manifold projection; both only for generator="diffusion". Runs under no_grad (not
+        ``energy_model`` (an EnergyModel, or any ``f(subgoals, mask, z_start, z_goal) -> (B,)``) enables
+        EBM guidance (scale ``ebm_scale``, default the constructor's), ``projector`` (a ManifoldProjector)
+        enables manifold projection; both only for generator="diffusion". Runs under no_grad (not
         inference_mode, so outputs stay usable in later autograd code); only the energy gradient
-        is computed with grad enabled.
+        is computed with grad enabled. The context's share of every network call (context tokens and,
+        for the DDPM's known timesteps, every layer's adaLN modulation) is computed once per call.
         """
         self._check_inputs(z_start, z_goal, subgoal_mask)
         if self.generator == "flow" and (energy_model is not None or projector is not None):
@@ -221,31 +242,39 @@ class HighLevelPlanner(nn.Module):
             x = x * maskf
 
         if self.generator == "flow":
+            encoded = self.denoiser.encode_context(context2, drop2)  # ODE times are not known in advance
+
             def velocity(x_u: Tensor, u: float) -> Tensor:
                 ts = torch.full((2 * b,), u * FLOW_TIME_SCALE, device=x_u.device)
-                v = self._guided_prediction(x_u, ts, context2, drop2, mask2, cfg_scale)
+                conditioning = self.denoiser.condition(timestep=ts, encoded=encoded)
+                v = self._guided_prediction(x_u, conditioning, mask2, cfg_scale)
                 return v if maskf is None else v * maskf
 
             return integrate(velocity, x, self.flow_ode_method, self.flow_ode_steps, **self.flow_ode_tolerances)
 
         sched = self.schedule
+        timesteps = sched.inference_timesteps[:, None]  # (L, 1): every step's timestep, known in advance
+        conditioning = self.denoiser.condition(context2, timesteps.expand(-1, 2 * b), drop2)
         cache: dict[str, Tensor] = {}
 
         def predict_noise(x_l: Tensor, j: int) -> Tensor:
-            eps = self._guided_prediction(
-                x_l, sched.inference_timesteps[j].expand(2 * b), context2, drop2, mask2, cfg_scale
-            )
+            eps = self._guided_prediction(x_l, conditioning.at(j), mask2, cfg_scale)
             cache["eps"] = eps
             return eps
+
+        energy = None if energy_model is None else _energy_function(energy_model, subgoal_mask, z_start, z_goal)
 
         def energy_mean_shift(x_l: Tensor, j: int) -> Tensor:
             variance = sched.reverse_steps[j].variance
             with torch.enable_grad():
                 x_req = x_l.detach().requires_grad_(True)
-                energy = energy_model(x_req, subgoal_mask, z_start, z_goal).sum()
-                (grad,) = torch.autograd.grad(energy, x_req)
+                (grad,) = torch.autograd.grad(energy(x_req).sum(), x_req)
             shift = (-ebm_scale * variance) * grad  # towards lower energy
             return shift if maskf is None else shift * maskf
+
+        literal_tweedie = projector is not None and self.projection_denoiser == "guided_sample"
+        # The literal reading's extra call is conditional only (no CFG), at the previous step's timestep.
+        conditioning_cond = self.denoiser.condition(context, timesteps.expand(-1, b)) if literal_tweedie else None
 
         def project(x_prev: Tensor, x_l: Tensor, j: int) -> Tensor:
             if maskf is not None:
@@ -253,9 +282,8 @@ class HighLevelPlanner(nn.Module):
             if projector is None or not self.projection_flags[j] or j == 0:
                 return x_prev
             step = sched.reverse_steps[j]
-            if self.projection_denoiser == "guided_sample":
-                t_prev = sched.inference_timesteps[j - 1].expand(b)
-                eps_prev = self.denoiser(x_prev, t_prev, context, subgoal_mask)
+            if literal_tweedie:
+                eps_prev = self.denoiser(x_prev, mask=subgoal_mask, conditioning=conditioning_cond.at(j - 1))
                 x0_hat = tweedie_at_level(x_prev, eps_prev, step.alpha_cumprod_prev)
             else:
                 x0_hat = tweedie_at_level(x_l, cache["eps"], step.alpha_cumprod)
@@ -265,7 +293,7 @@ class HighLevelPlanner(nn.Module):
             sched,
             predict_noise,
             x,
-            mean_shift=energy_mean_shift if energy_model is not None and ebm_scale != 0.0 else None,
+            mean_shift=energy_mean_shift if energy is not None and ebm_scale != 0.0 else None,
             post_step=project if (projector is not None or maskf is not None) else None,
             generator=generator,
         )

@@ -135,10 +135,14 @@ class LowLevelPlanner(nn.Module):
         b = z_start.shape[0]
         context = torch.stack([z_start, z_end], dim=1)
         x = self._source(z_start, generator)
+        # The context's share of every network call is computed once (for DDPM: with every step's timestep).
         if self.generator == "flow":
+            encoded = self.denoiser.encode_context(context)  # ODE times are not known in advance
+
             def velocity(x_u: Tensor, u: float) -> Tensor:
                 ts = torch.full((b,), u * FLOW_TIME_SCALE, device=x_u.device)
-                return self.denoiser(x_u, ts, context, segment_mask)
+                conditioning = self.denoiser.condition(timestep=ts, encoded=encoded)
+                return self.denoiser(x_u, mask=segment_mask, conditioning=conditioning)
 
             out = integrate(
                 velocity, x, self.ode_method, self.ode_steps,
@@ -146,9 +150,10 @@ class LowLevelPlanner(nn.Module):
             )
         else:
             sched = self.schedule
+            conditioning = self.denoiser.condition(context, sched.inference_timesteps[:, None].expand(-1, b))
 
             def predict_noise(x_l: Tensor, j: int) -> Tensor:
-                return self.denoiser(x_l, sched.inference_timesteps[j].expand(b), context, segment_mask)
+                return self.denoiser(x_l, mask=segment_mask, conditioning=conditioning.at(j))
 
             out = ddpm_reverse_loop(sched, predict_noise, x, generator=generator)
         if segment_mask is not None:

@@ -82,6 +82,9 @@ class ManifoldProjector(nn.Module):
         self.variance_retention = variance_retention
         self.register_buffer("bank", torch.zeros(0, max_subgoals, latent_dim))
         self.register_buffer("bank_mask", torch.zeros(0, max_subgoals, dtype=torch.bool))
+        # Squared norm of every bank subgoal (N, K), for the cosine similarities: derived from the bank (not
+        # saved), so a neighbour search does not re-read the whole N x K x D bank.
+        self.register_buffer("bank_sq_norms", torch.zeros(0, max_subgoals), persistent=False)
 
     @property
     def num_sequences(self) -> int:
@@ -103,6 +106,10 @@ class ManifoldProjector(nn.Module):
         mask = subgoal_mask.to(device=self.bank.device, dtype=torch.bool)
         self.bank = subgoals.to(device=self.bank.device, dtype=self.bank.dtype) * mask[..., None]
         self.bank_mask = mask
+        self._update_norms()
+
+    def _update_norms(self) -> None:
+        self.bank_sq_norms = self.bank.square().sum(dim=-1)
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
         # Buffers are pre-sized at construction (N = 0); resize them to the stored bank so the
@@ -115,6 +122,8 @@ class ManifoldProjector(nn.Module):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+        with torch.no_grad():
+            self._update_norms()
 
     def validate_coverage(self, subgoal_mask: Tensor | None) -> None:
         """Raise unless every query has at least 2 bank sequences covering its valid slots.
@@ -156,7 +165,7 @@ class ManifoldProjector(nn.Module):
         query = (x0_hat * maskf[..., None]).flatten(1)
         bank = self.bank.to(x0_hat.dtype)
         dots = query @ bank.flatten(1).T  # (B, N); bank padding is zero
-        bank_norm = (maskf @ bank.square().sum(dim=-1).T).sqrt()  # bank norm on the query's slots
+        bank_norm = (maskf @ self.bank_sq_norms.to(maskf.dtype).T).sqrt()  # bank norm on the query's slots
         sim = dots / (query.norm(dim=1, keepdim=True) * bank_norm).clamp_min(1e-12)
         covers = self._covers(subgoal_mask)
         sim = sim.masked_fill(~covers, float("-inf"))

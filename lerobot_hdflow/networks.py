@@ -8,11 +8,18 @@ adaLN conditioning. Classifier-free guidance replaces the context by a learned n
 
 ``SequenceDenoiser`` adds a zero-initialised output head predicting noise (DDPM) or velocity
 (rectified flow) per token; the energy model pools the hidden states to a scalar.
+
+Samplers call a network many times with the same context, and DDPM samplers at timesteps known in
+advance: ``ContextTransformer.condition`` computes the context tokens and every block's adaLN
+modulation once (for a whole schedule of timesteps in one batched pass per layer), and
+``forward(..., conditioning=...)`` then runs only the token pass. The result equals the plain
+forward up to floating-point rounding.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -48,6 +55,27 @@ def _modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1.0 + scale[:, None]) + shift[:, None]
 
 
+class Conditioning(NamedTuple):
+    """The part of a ContextTransformer forward that depends on (context, timestep) only.
+
+    context_tokens (B, C, h); block_modulations one (..., B, 6h) tensor per block and final_modulation
+    (..., B, 2h), where the optional leading dim indexes the steps of a schedule (see ``at``);
+    timestep: what it was built for, (B,) or (S, B), None without time conditioning.
+    """
+
+    context_tokens: Tensor
+    block_modulations: tuple[Tensor, ...]
+    final_modulation: Tensor
+    timestep: Tensor | None = None
+
+    def at(self, step: int) -> Conditioning:
+        """The conditioning of one step of a schedule-wide conditioning (views, no copies)."""
+        return Conditioning(
+            self.context_tokens, tuple(m[step] for m in self.block_modulations), self.final_modulation[step],
+            None if self.timestep is None else self.timestep[step],
+        )
+
+
 class TransformerBlock(nn.Module):
     """Pre-norm self-attention + MLP block with adaLN-Zero modulation from a conditioning vector."""
 
@@ -71,9 +99,10 @@ class TransformerBlock(nn.Module):
         nn.init.zeros_(self.modulation[1].weight)
         nn.init.zeros_(self.modulation[1].bias)
 
-    def forward(self, x: Tensor, cond: Tensor, attn_mask: Tensor | None = None) -> Tensor:
-        """x (B,S,h), cond (B,h), attn_mask (B,1,1,S) bool (True = may be attended) or None."""
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond).chunk(6, dim=-1)
+    def forward(self, x: Tensor, modulation: Tensor, attn_mask: Tensor | None = None) -> Tensor:
+        """x (B,S,h); modulation (B,6h) = self.modulation(cond) for the conditioning vector cond (B,h);
+        attn_mask (B,1,1,S) bool (True = may be attended) or None."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = modulation.chunk(6, dim=-1)
         b, s, h = x.shape
         qkv = self.qkv(_modulate(self.norm1(x), shift1, scale1))
         q, k, v = qkv.view(b, s, 3, self.num_heads, h // self.num_heads).permute(2, 0, 3, 1, 4)
@@ -139,38 +168,64 @@ class ContextTransformer(nn.Module):
         nn.init.zeros_(self.final_modulation[1].weight)
         nn.init.zeros_(self.final_modulation[1].bias)
 
-    def forward(
-        self,
-        x: Tensor,
-        context: Tensor,
-        timestep: Tensor | None = None,
-        mask: Tensor | None = None,
-        drop_context: Tensor | None = None,
-    ) -> Tensor:
-        """x (B,S,D); context (B,C,D); timestep (B,) float (diffusion step, or flow time x 1000);
-        mask (B,S) bool, True = real token (padded tokens are never attended to);
-        drop_context (B,) bool, True = use the learned null context (classifier-free guidance).
-        Returns hidden states of the sequence tokens, (B,S,hidden_dim)."""
-        b, s, _ = x.shape
-        if s > self.max_seq_len:
-            raise ValueError(f"Sequence length {s} exceeds max_seq_len={self.max_seq_len}.")
+    def encode_context(self, context: Tensor, drop_context: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The timestep-independent part of ``condition``: (context tokens (B,C,h), pooled context (B,h)) of
+        context (B,C,D); drop_context (B,) bool selects the learned null context (classifier-free guidance)."""
         if drop_context is not None:
             context = torch.where(drop_context[:, None, None], self.null_context.to(context.dtype), context)
-        cond = self.context_cond(context.flatten(1))
+        return self.context_in(context) + self.context_type, self.context_cond(context.flatten(1))
+
+    def condition(
+        self,
+        context: Tensor | None = None,
+        timestep: Tensor | None = None,
+        drop_context: Tensor | None = None,
+        encoded: tuple[Tensor, Tensor] | None = None,
+    ) -> Conditioning:
+        """Context tokens and adaLN modulations for context (B,C,D) (or its ``encode_context`` output
+        ``encoded``) at timestep (B,), or at every step of a schedule with timestep (S, B): then each layer
+        runs once over all S * B conditioning vectors, and ``Conditioning.at(j)`` picks step j."""
+        tokens, cond = self.encode_context(context, drop_context) if encoded is None else encoded
         if self.use_time:
             if timestep is None:
                 raise ValueError("This transformer is time-conditioned: pass timestep.")
             cond = cond + self.time_mlp(sinusoidal_embedding(timestep, self.hidden_dim, freqs=self.time_freqs))
-        tokens = torch.cat(
-            [self.context_in(context) + self.context_type, self.token_in(x) + self.positions[:s]], dim=1
+        return Conditioning(
+            tokens,
+            tuple(block.modulation(cond) for block in self.blocks),
+            self.final_modulation(cond),
+            timestep if self.use_time else None,
         )
+
+    def forward(
+        self,
+        x: Tensor,
+        context: Tensor | None = None,
+        timestep: Tensor | None = None,
+        mask: Tensor | None = None,
+        drop_context: Tensor | None = None,
+        conditioning: Conditioning | None = None,
+    ) -> Tensor:
+        """x (B,S,D); context (B,C,D); timestep (B,) float (diffusion step, or flow time x 1000);
+        mask (B,S) bool, True = real token (padded tokens are never attended to);
+        drop_context (B,) bool, True = use the learned null context (classifier-free guidance);
+        or, instead of context / timestep / drop_context, their precomputed ``conditioning`` (one step's).
+        Returns hidden states of the sequence tokens, (B,S,hidden_dim)."""
+        b, s, _ = x.shape
+        if s > self.max_seq_len:
+            raise ValueError(f"Sequence length {s} exceeds max_seq_len={self.max_seq_len}.")
+        if conditioning is None:
+            if context is None:
+                raise ValueError("Pass the context (or its precomputed conditioning).")
+            conditioning = self.condition(context, timestep, drop_context)
+        tokens = torch.cat([conditioning.context_tokens, self.token_in(x) + self.positions[:s]], dim=1)
         attn_mask = None
         if mask is not None:
             ctx_valid = mask.new_ones(b, self.num_context_tokens)
             attn_mask = torch.cat([ctx_valid, mask], dim=1)[:, None, None, :]
-        for block in self.blocks:
-            tokens = block(tokens, cond, attn_mask)
-        shift, scale = self.final_modulation(cond).chunk(2, dim=-1)
+        for block, modulation in zip(self.blocks, conditioning.block_modulations, strict=True):
+            tokens = block(tokens, modulation, attn_mask)
+        shift, scale = conditioning.final_modulation.chunk(2, dim=-1)
         return _modulate(self.final_norm(tokens[:, self.num_context_tokens :]), shift, scale)
 
 
@@ -202,12 +257,27 @@ class SequenceDenoiser(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
+    def encode_context(self, context: Tensor, drop_context: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """See ContextTransformer.encode_context (for samplers whose timesteps are not known in advance)."""
+        return self.backbone.encode_context(context, drop_context)
+
+    def condition(
+        self,
+        context: Tensor | None = None,
+        timestep: Tensor | None = None,
+        drop_context: Tensor | None = None,
+        encoded: tuple[Tensor, Tensor] | None = None,
+    ) -> Conditioning:
+        """Precomputed conditioning for ``forward(..., conditioning=...)``; see ContextTransformer.condition."""
+        return self.backbone.condition(context, timestep, drop_context, encoded)
+
     def forward(
         self,
         x: Tensor,
-        timestep: Tensor,
-        context: Tensor,
+        timestep: Tensor | None = None,
+        context: Tensor | None = None,
         mask: Tensor | None = None,
         drop_context: Tensor | None = None,
+        conditioning: Conditioning | None = None,
     ) -> Tensor:
-        return self.head(self.backbone(x, context, timestep, mask, drop_context))
+        return self.head(self.backbone(x, context, timestep, mask, drop_context, conditioning))

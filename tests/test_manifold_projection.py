@@ -131,6 +131,7 @@ def test_bank_state_dict_round_trip_bit_exact_with_different_sizes():
         assert dst.num_sequences == 7
         assert torch.equal(dst.bank.view(torch.int32), src.bank.view(torch.int32))
         assert torch.equal(dst.bank_mask, src.bank_mask)
+        assert torch.equal(dst.bank_sq_norms, src.bank_sq_norms)  # derived buffer follows the loaded bank
     with pytest.raises(ValueError, match="Bank must be"):
         ManifoldProjector(3, 5).load_state_dict(state)
 
@@ -143,3 +144,6 @@ def test_bank_safetensors_round_trip_as_in_lerobot_checkpoints(tmp_path):
     dst.set_bank(torch.randn(4, 3, 4))
     load_model(dst, str(tmp_path / "model.safetensors"))
     assert torch.equal(dst.bank, src.bank) and torch.equal(dst.bank_mask, src.bank_mask)
+    query = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(10))
+    for a, b in zip(dst.nearest_neighbours(query), src.nearest_neighbours(query), strict=True):
+        assert torch.equal(a, b)

@@ -8,6 +8,7 @@ from lerobot_hdflow.energy_model import EnergyModel
 from lerobot_hdflow.high_level_planner import HighLevelPlanner, projection_step_flags
 from lerobot_hdflow.low_level_planner import LowLevelPlanner
 from lerobot_hdflow.manifold_projection import ManifoldProjector
+from lerobot_hdflow.networks import Conditioning
 
 D, K = 4, 5
 
@@ -84,14 +85,19 @@ def test_high_level_sample_shapes_and_masks():
 
 
 class GaussianOracle(torch.nn.Module):
-    """Exact eps_theta for N(0, I) subgoals: eps = sqrt(1 - abar_t) x_t (samples are then ~N(0, I))."""
+    """Exact eps_theta for N(0, I) subgoals: eps = sqrt(1 - abar_t) x_t (samples are then ~N(0, I)), with the
+    denoiser interface the sampler uses (precomputed conditioning: here, just the timesteps)."""
 
     def __init__(self, schedule):
         super().__init__()
         self.schedule = schedule
 
-    def forward(self, x, timestep, context, mask=None, drop_context=None):
-        abar = self.schedule.alphas_cumprod[timestep.long()]
+    def condition(self, context=None, timestep=None, drop_context=None, encoded=None):
+        return Conditioning(context, (), timestep, timestep)
+
+    def forward(self, x, timestep=None, context=None, mask=None, drop_context=None, conditioning=None):
+        t = conditioning.timestep if conditioning is not None else timestep
+        abar = self.schedule.alphas_cumprod[t.long()]
         return (1 - abar).sqrt()[:, None, None] * x
 
 
