@@ -98,7 +98,7 @@ class Rig:
 def screwed():
     """Tabletop in the corner, leg set into the hole and screwed in, base set onto the leg and screwed on."""
     rig = Rig()
-    task, d = rig.task, rig.data
+    task = rig.task
     task.place_part("round_table_top", [*ASSEMBLED_TOP_XY, TOP_HALF_THICKNESS], 0.3)
     task.place_part("round_table_leg", [*(ASSEMBLED_TOP_XY + 0.001), 2 * TOP_HALF_THICKNESS + LEG_HALF_LENGTH + 0.01])
     rig.run(200)

@@ -10,7 +10,6 @@ import argparse
 from pathlib import Path
 
 import mujoco
-import numpy as np
 from PIL import Image
 
 from sim_envs.env import VALID_RANDOMNESS, VALID_TASKS, FrankaAssemblyEnv
