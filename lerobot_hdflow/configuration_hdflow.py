@@ -20,6 +20,7 @@ VALID_PROJECTION_LOSSES = ("tweedie", "sample")
 VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
 VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
 VALID_STAGE1_WINDOWS = ("memory", "loader")
+VALID_IDM_EPISODES = ("all", "successful")
 
 # Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
 # each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
@@ -125,6 +126,8 @@ class HDFlowConfig(PreTrainedConfig):
     contrastive_temperature: float = 0.1
     idm_hidden_dim: int = 512
     idm_num_layers: int = 2
+    # "all" transitions (the literal L_IDM) or those of "successful" episodes only (see world_model.py).
+    idm_episodes: str = "all"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -199,6 +202,7 @@ class HDFlowConfig(PreTrainedConfig):
             "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
             "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
             "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
+            "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
         }
         for name, (value, valid) in choices.items():
             if value not in valid:

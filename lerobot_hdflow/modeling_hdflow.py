@@ -71,6 +71,7 @@ def make_world_model(config: HDFlowConfig, from_checkpoint: bool = False) -> Wor
         lambda_wm=config.lambda_wm, lambda_idm=config.lambda_idm, lambda_contrastive=config.contrastive_weight,
         contrastive_dim=config.contrastive_projection_dim, contrastive_temperature=config.contrastive_temperature,
         idm_hidden_dim=config.idm_hidden_dim, idm_num_layers=config.idm_num_layers,
+        idm_successful_only=config.idm_episodes == "successful",
         goal_warmup_steps=config.goal_warmup_steps,
     )  # fmt: skip
     if world_model.encoder.dinov2 is not None:

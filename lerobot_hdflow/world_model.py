@@ -276,6 +276,9 @@ class WorldModel(nn.Module):
         lambda_wm, lambda_idm, lambda_contrastive: loss weights (paper: 1.0, 0.1, 0.1).
         contrastive_dim, contrastive_temperature: projection head f output width and tau.
         idm_hidden_dim, idm_num_layers: inverse dynamics MLP size.
+        idm_successful_only: fit L_IDM on the transitions of successful episodes only (the paper's
+            expectation does not name its data; the planners only ever ask the IDM for successful-like
+            transitions, and the random actions of failed episodes' noise bursts are noise to it).
         goal_warmup_steps: steps the goal observation is held to obtain z_G.
     """
 
@@ -311,6 +314,7 @@ class WorldModel(nn.Module):
         contrastive_temperature: float = 0.1,
         idm_hidden_dim: int = 512,
         idm_num_layers: int = 2,
+        idm_successful_only: bool = False,
         goal_warmup_steps: int = 4,
     ):
         super().__init__()
@@ -327,6 +331,7 @@ class WorldModel(nn.Module):
         self.lambda_wm, self.lambda_idm, self.lambda_contrastive = lambda_wm, lambda_idm, lambda_contrastive
         self.contrastive_temperature = contrastive_temperature
         self.goal_warmup_steps = goal_warmup_steps
+        self.idm_successful_only = idm_successful_only
 
         self.encoder = ObservationEncoder(
             feature_shapes, embed_dim=embed_dim, rgb_backbone=rgb_backbone, dinov2_model=dinov2_model,
@@ -488,7 +493,8 @@ class WorldModel(nn.Module):
             kl, kl_dyn, kl_rep = (masked_mean(x, valid) for x in (kl_step, dyn_step, rep_step))
         wm = recon + kl
 
-        idm = self.inverse_dynamics.loss(latents, actions, valid)
+        idm_valid = valid & episode_success[:, None] if self.idm_successful_only else valid
+        idm = self.inverse_dynamics.loss(latents, actions, idm_valid)
         goal_latents = self.encode_goal(goal_obs)
         contrastive, num_anchors, num_negatives = self._contrastive(latents, goal_latents, valid, episode_success)
 

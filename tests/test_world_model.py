@@ -251,6 +251,18 @@ def test_idm_gradient_flows_into_world_model():
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in wm.decoder.parameters())
 
 
+def test_idm_on_successful_episodes_ignores_the_actions_of_failures():
+    obs, actions, pad, goal, success = make_batch()
+    wm = make_model(idm_successful_only=True).eval()  # deterministic latents
+    _, terms = wm.loss(obs, actions, pad, goal, success)
+    changed = actions.clone()
+    changed[~success] += 5.0  # failed episodes' actions only
+    _, terms_changed = wm.loss(obs, changed, pad, goal, success)
+    assert terms_changed["idm"] == pytest.approx(terms["idm"])
+    _, terms_all = make_model(idm_successful_only=False).eval().loss(obs, changed, pad, goal, success)
+    assert terms_all["idm"] > terms["idm"] + 1.0
+
+
 @pytest.mark.parametrize(("use_rssm", "action_conditioned"), [(True, False), (True, True), (False, False)])
 def test_pad_mask_excludes_padded_steps(use_rssm, action_conditioned):
     wm = make_model(use_rssm=use_rssm, action_conditioned=action_conditioned).eval()
