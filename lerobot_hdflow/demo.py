@@ -20,15 +20,22 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-# Small networks for a CPU run. Everything else (step counts of the samplers, guidance, projection,
-# subgoal interval) stays at the paper's values.
+# Small networks for a CPU run, and what a budget of about a thousand steps per stage needs: a larger
+# step size than the paper's 1e-4 (tuned for 50k+ steps), and an inverse dynamics model that shapes the
+# latents (lambda_idm 1.0) and learns from successful episodes only (the noise bursts of failed ones
+# make it command small random roll/pitch rotations, which the orientation target integrates into a
+# tilted gripper). Measured in benchmarks/results/idm_tracking.md. Everything else (step counts of the
+# samplers, guidance, projection, subgoal interval) stays at the paper's values.
 CPU_POLICY_FLAGS = {
-    "stoch_num_vars": 8,
-    "stoch_num_classes": 8,
+    "optimizer_lr": 1e-3,
+    "stoch_num_vars": 16,
+    "stoch_num_classes": 16,
     "deter_dim": 128,
     "wm_hidden_dim": 128,
     "embed_dim": 64,
-    "idm_hidden_dim": 128,
+    "lambda_idm": 1.0,
+    "idm_episodes": "successful",
+    "idm_hidden_dim": 256,
     "planner_num_layers": 2,
     "planner_num_heads": 4,
     "planner_hidden_dim": 128,
@@ -129,12 +136,16 @@ def main(argv: list[str] | None = None) -> dict:
 
     info = json.loads((eval_dir / "eval_info.json").read_text())
     success = info["overall"]["pc_success"]
+    # The env rewards each completed phase with 1, so an episode's summed reward is its phases completed.
+    phases = info["overall"]["avg_sum_reward"]
     videos = sorted(str(p) for p in (eval_dir / "videos").rglob("*.mp4"))
     summary = {"task": args.task, "randomness": args.randomness, "success_rate_pc": success,
+               "mean_phases_completed": phases,
                "eval_episodes": args.eval_episodes, "seconds": timings, "checkpoint": str(checkpoint),
                "eval_info": str(eval_dir / "eval_info.json"), "videos": videos}
     (run_dir / "demo_summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"\nHDFlow on {args.task} ({args.randomness}): {success:.1f}% success over {args.eval_episodes} episodes")
+    print(f"\nHDFlow on {args.task} ({args.randomness}): {success:.1f}% success over {args.eval_episodes} episodes, "
+          f"{phases:.2f} phases completed per episode on average")
     print(f"checkpoint:  {checkpoint}\neval_info:   {eval_dir / 'eval_info.json'}")
     print(f"videos:      {eval_dir / 'videos'} ({len(videos)} files)\nsummary:     {run_dir / 'demo_summary.json'}")
     print("time per phase: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))

@@ -1,8 +1,8 @@
 """The demo in miniature, through the real command lines: record -> lerobot-train -> lerobot-eval.
 
 Same wiring as `python -m lerobot_hdflow.demo` (its CPU network sizes are imported from the demo
-module), shrunk to a tiny budget: 2 successful + 1 failed one_leg episodes cut at 260 steps (the expert
-succeeds in about 245), a few training steps through both stages, 2 evaluation episodes of 20 steps.
+module), shrunk to a tiny budget: 2 successful + 1 failed one_leg episodes cut at 400 steps (the expert
+succeeds in about 290), a few training steps through both stages, 2 evaluation episodes of 20 steps.
 The same recorded dataset serves the in-training evaluation of configs/one_leg_state_cpu.json and the
 feature-mismatch check.
 """

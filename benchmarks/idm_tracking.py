@@ -1,0 +1,149 @@
+"""How well a trained HDFlow world model + inverse dynamics model can execute a plan, with planners left out.
+
+Two measures on a checkpoint (stage 1 is enough):
+
+1. Fit on the training data: R^2 of IDM(z_t, z_{t+1}) per action dimension over the filtered latents of
+   the dataset's successful episodes, and the decoder's reconstruction error per observation feature.
+2. Oracle-plan tracking in the simulator: for each seed the scripted expert is run once and its
+   filtered latents z*_t are kept; then the same seed is replayed with a_t = IDM(z_t, z*_{t+1}) (z_t the
+   policy's own filtered latent), which is what the MPC loop does along a perfect plan. Reported: phases
+   completed, and how far the end effector and the first part are from the expert's at a few times.
+
+A policy cannot execute better than its IDM tracks a perfect plan, so this separates world-model/IDM
+problems from planner problems. Results go to benchmarks/results/idm_tracking.md (appended per run).
+
+Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
+           --dataset-root <dataset> [--seeds 3] [--task one_leg] [--randomness low] [--label text]
+"""
+
+import argparse
+import json
+
+import numpy as np
+import torch
+from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
+from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
+from sim_envs.env import FrankaAssemblyEnv
+from sim_envs.experts import make_expert
+
+MD_PATH = RESULTS_DIR / "idm_tracking.md"
+REPORT_TIMES = (10, 20, 40, 80, 160)
+
+
+@torch.no_grad()
+def fit_on_dataset(policy, root: str) -> dict:
+    cfg, wm = policy.config, policy.world_model
+    meta = LeRobotDatasetMetadata("local/idm_tracking", root=root)
+    frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
+    successful = episode_success_table(meta, cfg.success_key)
+    obs_keys = list(cfg.world_model_input_features)
+    preds, actions, errors = [], [], {k: [] for k in obs_keys}
+    for ep in range(meta.total_episodes):
+        start, end = int(meta.episodes[ep]["dataset_from_index"]), int(meta.episodes[ep]["dataset_to_index"])
+        if not successful[ep]:
+            continue
+        episode = frames.episode(start, end)
+        latents = wm.latent(wm.observe({k: episode[k][None] for k in obs_keys}, episode["action"][None]))[0]
+        preds.append(wm.inverse_dynamics(latents[:-1], latents[1:]))
+        actions.append(episode["action"][:-1])
+        decoded = wm.decode(latents)
+        for k in obs_keys:
+            errors[k].append((decoded[k] - episode[k]).pow(2).mean(0))
+    pred, target = torch.cat(preds), torch.cat(actions)
+    r2 = 1 - (pred - target).pow(2).mean(0) / target.var(0).clamp(min=1e-12)
+    return {"idm_r2": [round(float(x), 3) for x in r2],
+            "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}
+
+
+def rollout(env, seed, policy, pre, act_fn, max_steps, on_reset=None):
+    """One episode with act_fn(obs, latent, step) -> action; returns (latents, final info, trace)."""
+    wm, keys = policy.world_model, list(policy.config.world_model_input_features)
+    obs, _ = env.reset(seed=seed)
+    if on_reset is not None:
+        on_reset()
+    state, latents, trace, info = wm.initial_state(1), [], [], {}
+    for step in range(max_steps):
+        batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
+                     "observation.environment_state": torch.as_tensor(obs["environment_state"],
+                                                                      dtype=torch.float32)[None]})
+        with torch.no_grad():
+            state = wm.observe_step(state, {k: batch[k] for k in keys}, None)
+            latents.append(wm.latent(state))
+            action = act_fn(obs, latents[-1], step)
+        obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1).astype(np.float32))
+        trace.append((obs["agent_pos"][:3].copy(), obs["environment_state"][:3].copy()))
+        if terminated or truncated:
+            break
+    return latents, info, trace
+
+
+def track(policy, pre, post, task, randomness, seed, max_steps) -> dict:
+    env = FrankaAssemblyEnv(task=task, randomness=randomness, obs_type="state")
+    expert = make_expert(env, seed=seed)
+    expert_latents, expert_info, expert_trace = rollout(env, seed, policy, pre, lambda obs, z, t: expert.act(obs),
+                                                        max_steps, on_reset=expert.reset)
+
+    def idm_towards_expert(obs, z, t):
+        target = expert_latents[min(t + 1, len(expert_latents) - 1)]
+        return post(policy.world_model.inverse_dynamics(z, target)).numpy()[0]
+
+    _, info, trace = rollout(env, seed, policy, pre, idm_towards_expert, max_steps)
+    deviation = {}
+    for t in REPORT_TIMES:
+        if t < min(len(trace), len(expert_trace)):
+            deviation[t] = (round(100 * float(np.linalg.norm(trace[t][0] - expert_trace[t][0])), 1),
+                            round(100 * float(np.linalg.norm(trace[t][1] - expert_trace[t][1])), 1))
+    return {"seed": seed, "expert_phases": int(expert_info["phases_completed"]),
+            "phases": int(info["phases_completed"]), "success": bool(info["is_success"]),
+            "deviation_cm": deviation}
+
+
+def markdown(result: dict, info: dict) -> str:
+    lines = [header(f"IDM tracking of an oracle plan: {result['label']}", info, result["command"], result["date"])]
+    lines.append(f"- checkpoint: `{result['checkpoint']}`; dataset: `{result['dataset']}`; "
+                 f"{result['task']} / {result['randomness']}\n")
+    lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
+    lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
+    lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
+                 "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
+    for row in result["tracking"]:
+        dev = ", ".join(f"t={t}: {ee}/{part}" for t, (ee, part) in row["deviation_cm"].items())
+        lines.append(f"| {row['seed']} | {row['expert_phases']} | {row['phases']} | {row['success']} | {dev} |\n")
+    return "".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--dataset-root", required=True)
+    p.add_argument("--task", default="one_leg")
+    p.add_argument("--randomness", default="low")
+    p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
+    p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--label", default="")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
+    info = machine_info()
+    result = {"label": args.label or args.checkpoint, "command": command_line(), "date": now(),
+              "checkpoint": args.checkpoint, "dataset": args.dataset_root, "task": args.task,
+              "randomness": args.randomness, "fit": fit_on_dataset(policy, args.dataset_root)}
+    print("fit:", json.dumps(result["fit"]), flush=True)
+    result["tracking"] = []
+    for seed in range(10_000, 10_000 + args.seeds):
+        row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps)
+        print(json.dumps(row), flush=True)
+        result["tracking"].append(row)
+    text = markdown(result, info)
+    print(text)
+    with MD_PATH.open("a") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()
