@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -33,11 +35,11 @@ WORKSPACE_HIGH = np.array([0.8, 0.45, 0.5])
 DEPTH_FAR = 2.0  # m: depth images are clipped to this range
 PART_BOUNDS = np.array([1.5, 1.5, 1.5])  # parts outside |x|,|y|,z < these (or below the floor) were flung away
 MAX_PART_SPEED = 5.0  # m/s
-_BAD_PHYSICS_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-)
+_BAD_PHYSICS_WARNINGS = [
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+]
 
 
 class FrankaAssemblyEnv(gym.Env):
@@ -102,7 +104,6 @@ class FrankaAssemblyEnv(gym.Env):
         self.arm = PandaArm(self.model, self.data)
         self.assembly.bind(self.model, self.data)
         self.n_substeps = round(1.0 / (CONTROL_HZ * PHYSICS_TIMESTEP))
-        self._substep_fractions = (np.arange(1, self.n_substeps + 1) / self.n_substeps)[:, None]
         self._renderer: mujoco.Renderer | None = None
         self._depth_renderer: mujoco.Renderer | None = None
 
@@ -139,8 +140,7 @@ class FrankaAssemblyEnv(gym.Env):
         self.arm.reset()
         self.assembly.reset(self.np_random, self.randomness)
         mujoco.mj_forward(m, d)
-        for _ in range(self.n_substeps // 2):  # let the parts settle onto the table
-            mujoco.mj_step(m, d)
+        mujoco.mj_step(m, d, self.n_substeps // 2)  # let the parts settle onto the table (50 ms)
         self._target_pos, quat = self.arm.ee_pose()
         self._target_rel_quat = quat_mul(quat, quat_conj(NEUTRAL_QUAT))
         self._elapsed_steps = 0
@@ -191,36 +191,34 @@ class FrankaAssemblyEnv(gym.Env):
             )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action contains NaN or inf: {a}; send finite values in [-1, 1]")
-        return np.clip(a, -1.0, 1.0)
+        return np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's call overhead is several times larger
 
     def _apply_action(self, a: np.ndarray) -> None:
         m, d, arm = self.model, self.data, self.arm
-        ee_pos, _ = arm.ee_pose()
-        target = np.clip(self._target_pos + POSITION_SCALE * a[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
+        ee_pos = d.site_xpos[arm.site]
+        target = np.minimum(np.maximum(self._target_pos + POSITION_SCALE * a[:3], WORKSPACE_LOW), WORKSPACE_HIGH)
         lead = target - ee_pos
-        if np.linalg.norm(lead) > MAX_TARGET_LEAD:
-            target = ee_pos + lead * (MAX_TARGET_LEAD / np.linalg.norm(lead))
+        lead_norm = math.sqrt(lead @ lead)
+        if lead_norm > MAX_TARGET_LEAD:
+            target = ee_pos + lead * (MAX_TARGET_LEAD / lead_norm)
         self._target_pos = target
 
         dq = a[3:7]
-        norm = np.linalg.norm(dq)
+        norm = math.sqrt(dq @ dq)
         if norm > 1e-6:
             rotvec = quat_to_rotvec(dq / norm)
-            angle = np.linalg.norm(rotvec)
+            angle = math.sqrt(rotvec @ rotvec)
             if angle > MAX_ROTATION:
                 rotvec *= MAX_ROTATION / angle
             rel = quat_mul(rotvec_to_quat(rotvec), self._target_rel_quat)
-            self._target_rel_quat = rel / np.linalg.norm(rel)
+            self._target_rel_quat = rel / math.sqrt(rel @ rel)
 
         q_goal = arm.solve_ik(self._target_pos, quat_mul(self._target_rel_quat, NEUTRAL_QUAT))
-        q_start = d.ctrl[arm.arm_ctrl]
-        # Interpolated setpoints: a once-per-step jump makes grasped parts slip.
-        setpoints = q_start + self._substep_fractions * (q_goal - q_start)
+        # Setpoints interpolated linearly over the substeps (a once-per-step jump makes grasped parts
+        # slip): the servos integrate this rate into their setpoints, reaching q_goal after the last one.
+        d.ctrl[arm.arm_ctrl_slice] = (q_goal - d.act[arm.arm_act_slice]) / (self.n_substeps * m.opt.timestep)
         d.ctrl[arm.gripper_ctrl] = 0.5 * (1.0 - a[7])
-        ctrl = arm.arm_ctrl_slice
-        for q in setpoints:
-            d.ctrl[ctrl] = q
-            mujoco.mj_step(m, d)
+        mujoco.mj_step(m, d, self.n_substeps)
 
     # ----- progress -------------------------------------------------------------------------------
     def _latch_phases(self) -> None:
@@ -230,9 +228,9 @@ class FrankaAssemblyEnv(gym.Env):
 
     def _detect_physics_failure(self) -> bool:
         d = self.data
-        if any(d.warning[w].number > 0 for w in _BAD_PHYSICS_WARNINGS):
+        if d.warning.number[_BAD_PHYSICS_WARNINGS].any():
             return True
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+        if not math.isfinite(d.qpos.sum() + d.qvel.sum()):  # a NaN or inf anywhere propagates into the sum
             return True
         pos = d.xpos[self.assembly.part_bodies]
         if (np.abs(pos) > PART_BOUNDS).any() or (pos[:, 2] < -0.1).any():
@@ -256,13 +254,14 @@ class FrankaAssemblyEnv(gym.Env):
         obs = {}
         if self.obs_type in ("state", "pixels_state"):
             pos, quat = self.arm.ee_pose()
-            rel = quat_mul(quat, quat_conj(NEUTRAL_QUAT))
-            rel = rel if rel[0] >= 0 else -rel
+            rel = quat_mul(quat, _NEUTRAL_CONJ)
             lin, ang = self.arm.ee_velocity()
-            agent = np.concatenate([pos, rel, lin, ang, [self.arm.gripper_width()]])
+            agent = np.empty(14)
+            agent[:3], agent[3:7], agent[7:10], agent[10:13] = pos, rel if rel[0] >= 0 else -rel, lin, ang
+            agent[13] = self.arm.gripper_width()
             env_state = self.assembly.part_poses().reshape(-1)
-            obs["agent_pos"] = np.nan_to_num(agent).astype(np.float32)
-            obs["environment_state"] = np.nan_to_num(env_state).astype(np.float32)
+            obs["agent_pos"] = _finite_float32(agent)
+            obs["environment_state"] = _finite_float32(env_state)
         if self.obs_type in ("pixels", "pixels_state"):
             cams = {c: self._render_camera(c) for c in ("front", "wrist")}
             if self.use_depth:
@@ -284,6 +283,14 @@ class FrankaAssemblyEnv(gym.Env):
         self._depth_renderer.update_scene(self.data, camera=camera)
         depth = self._depth_renderer.render()
         return np.clip(np.nan_to_num(depth, nan=DEPTH_FAR), 0.0, DEPTH_FAR).astype(np.float32)[..., None]
+
+
+_NEUTRAL_CONJ = quat_conj(NEUTRAL_QUAT)
+
+
+def _finite_float32(x: np.ndarray) -> np.ndarray:
+    """float32 copy with NaN/inf replaced (a blown-up state still yields a valid observation)."""
+    return (x if np.isfinite(x).all() else np.nan_to_num(x)).astype(np.float32)
 
 
 def _check_choice(name: str, value, valid: tuple) -> None:

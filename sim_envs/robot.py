@@ -7,6 +7,7 @@ and the robot base at the world origin.
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -116,6 +117,25 @@ def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * v / angle])
 
 
+def _rotation_error(target, current) -> np.ndarray:
+    """Rotation vector (world frame) of target * conj(current), both unit quaternions (w, x, y, z) as
+    lists: `quat_to_rotvec(quat_mul(target, quat_conj(current)))` in plain float arithmetic (the IK
+    needs it twice a step and numpy's per-call overhead dominates on 4-vectors)."""
+    tw, tx, ty, tz = target
+    cw, cx, cy, cz = current
+    w = tw * cw + tx * cx + ty * cy + tz * cz
+    vx = -tw * cx + tx * cw - ty * cz + tz * cy
+    vy = -tw * cy + tx * cz + ty * cw - tz * cx
+    vz = -tw * cz - tx * cy + ty * cx + tz * cw
+    if w < 0:
+        w, vx, vy, vz = -w, -vx, -vy, -vz
+    s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if s < 1e-12:
+        return np.zeros(3)
+    k = 2.0 * math.atan2(s, w) / s
+    return np.array([vx * k, vy * k, vz * k])
+
+
 def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
@@ -129,16 +149,20 @@ class PandaArm:
         self.arm_dof = np.array([model.jnt_dofadr[model.joint(j).id] for j in ARM_JOINTS])
         self.finger_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in FINGER_JOINTS])
         self.arm_ctrl = np.array([model.actuator(f"{j}_servo").id for j in ARM_JOINTS])
-        # the servos are declared consecutively in panda.xml: a slice writes ctrl faster than an index array
-        assert (np.diff(self.arm_ctrl) == 1).all()
+        # The servos' setpoints are their activations (integrators, see panda.xml), declared consecutively:
+        # slices write ctrl and act faster than index arrays.
+        self.arm_act = model.actuator_actadr[self.arm_ctrl]
+        assert (np.diff(self.arm_ctrl) == 1).all() and (np.diff(self.arm_act) == 1).all()
         self.arm_ctrl_slice = slice(int(self.arm_ctrl[0]), int(self.arm_ctrl[-1]) + 1)
+        self.arm_act_slice = slice(int(self.arm_act[0]), int(self.arm_act[-1]) + 1)
         self.gripper_ctrl = model.actuator("panda_hand_actuator").id
         self.site = model.site(EE_SITE).id
         self.hand_body = model.body("panda_hand").id
         ranges = model.jnt_range[[model.joint(j).id for j in ARM_JOINTS]]
         self.q_low, self.q_high = ranges[:, 0] + 0.02, ranges[:, 1] - 0.02
         self._ik_data = mujoco.MjData(model)
-        self._eye7, self._damping_eye = np.eye(7), np.eye(6)
+        self._err, self._quat, self._jac = np.empty(6), np.empty(4), np.empty((6, 7))
+        self._eye6 = np.eye(6)
         # the arm's joints come first and in order in every scene (panda.xml is merged before the task)
         assert (np.diff(self.arm_qpos) == 1).all() and (np.diff(self.arm_dof) == 1).all()
         self.arm_qpos_slice = slice(int(self.arm_qpos[0]), int(self.arm_qpos[-1]) + 1)
@@ -153,7 +177,8 @@ class PandaArm:
         d = self.data
         d.qpos[self.arm_qpos] = qpos
         d.qpos[self.finger_qpos] = MAX_GRIPPER_WIDTH / 2 if gripper_open else 0.0
-        d.ctrl[self.arm_ctrl] = qpos
+        d.act[self.arm_act] = qpos  # servo setpoints
+        d.ctrl[self.arm_ctrl] = 0.0  # setpoint rates
         d.ctrl[self.gripper_ctrl] = 1.0 if gripper_open else 0.0
 
     def ee_pose(self, data: mujoco.MjData | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -170,6 +195,14 @@ class PandaArm:
     def gripper_width(self) -> float:
         return float(self.data.qpos[self.finger_qpos].sum())
 
+    def _solve_spd(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """x = a^-1 b for a symmetric positive definite 6x6 a (MuJoCo's Cholesky: far less call overhead
+        than numpy.linalg.solve on such small systems)."""
+        mujoco.mju_cholFactor(a, 0.0)
+        x = np.empty(6)
+        mujoco.mju_cholSolve(x, a, b)
+        return x
+
     def solve_ik(
         self, target_pos: np.ndarray, target_quat: np.ndarray, iterations: int = 2, damping: float = 0.03
     ) -> np.ndarray:
@@ -178,32 +211,32 @@ class PandaArm:
         Damped least squares on the 6-D pose error (position in m, rotation vector in rad) with a small
         null-space pull towards HOME_QPOS so the redundant elbow stays in a well-conditioned posture.
         """
-        m, d, arm = self.model, self._ik_data, self.arm_qpos_slice
+        m, d, arm, dofs = self.model, self._ik_data, self.arm_qpos_slice, self.arm_dof_slice
         d.qpos[:] = self.data.qpos
         q = d.qpos[arm].copy()
-        err = np.empty(6)
+        err, quat, jac = self._err, self._quat, self._jac
+        target_quat = target_quat.tolist()
+        lam = self._eye6 * damping**2
         for _ in range(iterations):
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
-            pos, quat = self.ee_pose(d)
-            err[:3] = target_pos - pos
-            err[3:] = quat_to_rotvec(quat_mul(target_quat, quat_conj(quat)))
+            err[:3] = target_pos - d.site_xpos[self.site]
+            mujoco.mju_mat2Quat(quat, d.site_xmat[self.site])
+            err[3:] = _rotation_error(target_quat, quat.tolist())
             mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
-            jac = np.vstack([self._jacp[:, self.arm_dof_slice], self._jacr[:, self.arm_dof_slice]])
-            posture = 0.03 * (HOME_QPOS - q)
-            free = np.ones(7, bool)
+            jac[:3], jac[3:] = self._jacp[:, dofs], self._jacr[:, dofs]
+            pull = 0.03 * (HOME_QPOS - q)  # null-space posture pull
+            j = jac
             for _ in range(2):
-                # Joints that the step would drive past a limit are frozen and the step re-solved, so the
-                # other joints take over instead of the solution stalling at the limit.
-                j = jac * free
-                sol = np.linalg.solve(j @ j.T + self._damping_eye * damping**2, np.column_stack([err, j]))
-                null = (self._eye7 - j.T @ sol[:, 1:]) * free
-                dq = j.T @ sol[:, 0] + null @ posture
+                # DLS with a null-space posture term: dq = p + J^T (J J^T + lambda^2 I)^-1 (err - J p).
+                dq = pull + j.T @ self._solve_spd(j @ j.T + lam, err - j @ pull)
                 step = q + dq
                 blocked = ((step < self.q_low) & (dq < 0)) | ((step > self.q_high) & (dq > 0))
                 if not blocked.any():
                     break
-                free &= ~blocked
-            q = np.clip(q + dq, self.q_low, self.q_high)
+                # Joints that the step would drive past a limit are frozen (zero Jacobian column and pull)
+                # and the step re-solved, so the other joints take over instead of stalling at the limit.
+                j, pull = j * ~blocked, pull * ~blocked
+            q = np.minimum(np.maximum(q + dq, self.q_low), self.q_high)
             d.qpos[arm] = q
         return q

@@ -107,6 +107,8 @@ class AssemblyTask(ABC):
         self.part_bodies = np.array([model.body(n).id for n in self.part_names])
         self.part_qpos = np.array([model.jnt_qposadr[model.body_jntadr[b]] for b in self.part_bodies])
         self.part_dof = np.array([model.jnt_dofadr[model.body_jntadr[b]] for b in self.part_bodies])
+        self._lin_vel_dofs = (self.part_dof[:, None] + np.arange(3)).reshape(-1)
+        self._geom_masks: dict[frozenset[int], np.ndarray] = {}
 
     @abstractmethod
     def reset(self, rng: np.random.Generator, randomness: str) -> None:
@@ -132,21 +134,31 @@ class AssemblyTask(ABC):
 
     def part_poses(self) -> np.ndarray:
         """(n_parts, 7) world poses: position and unit quaternion (w, x, y, z) with w >= 0."""
-        poses = np.concatenate([self.data.xpos[self.part_bodies], self.data.xquat[self.part_bodies]], axis=1)
-        poses[poses[:, 3] < 0, 3:] *= -1
+        poses = np.empty((len(self.part_bodies), 7))
+        poses[:, :3], poses[:, 3:] = self.data.xpos[self.part_bodies], self.data.xquat[self.part_bodies]
+        poses[:, 3:] *= np.where(poses[:, 3:4] < 0, -1.0, 1.0)
         return poses
 
     def part_speeds(self) -> np.ndarray:
-        lin = self.data.qvel[self.part_dof[:, None] + np.arange(3)]
-        return np.sqrt((lin**2).sum(axis=1))
+        lin = self.data.qvel[self._lin_vel_dofs]
+        return np.sqrt((lin * lin).reshape(-1, 3).sum(axis=1))
+
+    def _geom_mask(self, geoms) -> np.ndarray:
+        key = frozenset(geoms)
+        mask = self._geom_masks.get(key)
+        if mask is None:
+            mask = self._geom_masks[key] = np.zeros(self.model.ngeom, bool)
+            mask[list(key)] = True
+        return mask
 
     def contacting(self, geoms_a: set[int], geoms_b: set[int]) -> bool:
+        """Whether any active contact is between a geom of `geoms_a` and one of `geoms_b`."""
         d = self.data
-        for i in range(d.ncon):
-            g1, g2 = d.contact.geom1[i], d.contact.geom2[i]
-            if (g1 in geoms_a and g2 in geoms_b) or (g2 in geoms_a and g1 in geoms_b):
-                return True
-        return False
+        if d.ncon == 0:
+            return False
+        a, b = self._geom_mask(geoms_a), self._geom_mask(geoms_b)
+        g1, g2 = d.contact.geom1, d.contact.geom2
+        return bool((a[g1] & b[g2]).any() or (a[g2] & b[g1]).any())
 
     def body_geoms(self, body: int) -> set[int]:
         m = self.model
@@ -238,6 +250,10 @@ class ScrewThread:
         """Engage the thread if the part sits upright and centred on the floor. Returns engaged."""
         if self.engaged:
             return True
+        d = self.data
+        offset = d.xpos[self.part_body] - self.part_half_length * d.xmat[self.part_body][2::3] - d.xpos[self.follower_body]
+        if offset @ offset > self.max_offset**2 + 0.002**2:  # cheap exit: too far from the floor's centre
+            return False
         local, tilt = self.part_bottom_in_follower()
         if tilt < self.max_tilt and np.hypot(local[0], local[1]) < self.max_offset and -0.001 < local[2] < 0.002:
             d, m = self.data, self.model

@@ -128,6 +128,7 @@ class OneLegTask(AssemblyTask):
         for t in self.threads:
             t.bind(model, data)
         self.top_body, self.leg_body = self.part_bodies
+        self._follower_bodies = np.array([t.follower_body for t in self.threads])
         self.leg_geoms = self.body_geoms(self.leg_body)
         self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
         self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
@@ -174,10 +175,10 @@ class OneLegTask(AssemblyTask):
         if any(t.engaged for t in self.threads):
             return
         d = self.data
-        bottom = d.xpos[self.leg_body] - LEG_HALF_LENGTH * body_axis(d, self.leg_body)
+        bottom = d.xpos[self.leg_body] - LEG_HALF_LENGTH * d.xmat[self.leg_body][2::3]
         # only the hole nearest the leg's bottom can engage
-        nearest = min(self.threads, key=lambda t: float(((d.xpos[t.follower_body][:2] - bottom[:2]) ** 2).sum()))
-        nearest.try_engage()
+        gap = d.xpos[self._follower_bodies, :2] - bottom[:2]
+        self.threads[int(np.argmin((gap * gap).sum(axis=1)))].try_engage()
 
     # ----- progress and success -------------------------------------------------------------------
     @property

@@ -121,14 +121,17 @@
     </fixed>
   </tendon>
   <actuator>
-    <!-- joint position servos (kp, kv after Franka's default impedance); ctrl = joint angle target -->
-    <general name="panda_joint1_servo" joint="panda_joint1" ctrlrange="-2.897 2.897" forcerange="-87 87" gainprm="4500" biastype="affine" biasprm="0 -4500 -450"/>
-    <general name="panda_joint2_servo" joint="panda_joint2" ctrlrange="-1.7627 1.7627" forcerange="-87 87" gainprm="4500" biastype="affine" biasprm="0 -4500 -450"/>
-    <general name="panda_joint3_servo" joint="panda_joint3" ctrlrange="-2.897 2.897" forcerange="-87 87" gainprm="3500" biastype="affine" biasprm="0 -3500 -350"/>
-    <general name="panda_joint4_servo" joint="panda_joint4" ctrlrange="-3.0717 -0.0698" forcerange="-87 87" gainprm="3500" biastype="affine" biasprm="0 -3500 -350"/>
-    <general name="panda_joint5_servo" joint="panda_joint5" ctrlrange="-2.897 2.897" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
-    <general name="panda_joint6_servo" joint="panda_joint6" ctrlrange="-0.0174 3.7524" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
-    <general name="panda_joint7_servo" joint="panda_joint7" ctrlrange="-2.897 2.897" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
+    <!-- joint position servos (kp, kv after Franka's default impedance). The setpoint is the actuator's
+         activation: an integrator (act' = ctrl, clamped to the joint range) driven by a constant rate for
+         one control step, so the setpoint ramps linearly over the step's substeps inside one mj_step call;
+         actearly: each substep's force uses the setpoint at the end of that substep. -->
+    <general name="panda_joint1_servo" joint="panda_joint1" dyntype="integrator" actlimited="true" actrange="-2.897 2.897" actearly="true" forcerange="-87 87" gainprm="4500" biastype="affine" biasprm="0 -4500 -450"/>
+    <general name="panda_joint2_servo" joint="panda_joint2" dyntype="integrator" actlimited="true" actrange="-1.7627 1.7627" actearly="true" forcerange="-87 87" gainprm="4500" biastype="affine" biasprm="0 -4500 -450"/>
+    <general name="panda_joint3_servo" joint="panda_joint3" dyntype="integrator" actlimited="true" actrange="-2.897 2.897" actearly="true" forcerange="-87 87" gainprm="3500" biastype="affine" biasprm="0 -3500 -350"/>
+    <general name="panda_joint4_servo" joint="panda_joint4" dyntype="integrator" actlimited="true" actrange="-3.0717 -0.0698" actearly="true" forcerange="-87 87" gainprm="3500" biastype="affine" biasprm="0 -3500 -350"/>
+    <general name="panda_joint5_servo" joint="panda_joint5" dyntype="integrator" actlimited="true" actrange="-2.897 2.897" actearly="true" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
+    <general name="panda_joint6_servo" joint="panda_joint6" dyntype="integrator" actlimited="true" actrange="-0.0174 3.7524" actearly="true" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
+    <general name="panda_joint7_servo" joint="panda_joint7" dyntype="integrator" actlimited="true" actrange="-2.897 2.897" actearly="true" forcerange="-12 12" gainprm="2000" biastype="affine" biasprm="0 -2000 -200"/>
     <!-- ctrl 0 = closed, 1 = fully open (80 mm) -->
     <general name="panda_hand_actuator" tendon="split" forcelimited="true" forcerange="-100 100" ctrlrange="0 1" gainprm="24 0 0" biastype="affine" biasprm="0 -600 -50"/>
   </actuator>
