@@ -56,7 +56,7 @@ class FrankaAssemblyEnv(gym.Env):
       - [7] gripper: -1 = fully open (80 mm), +1 = closed; values between set a proportional width
         target (width = 80 mm * (1 - a) / 2), squeezing whatever is in between.
     The Cartesian target is turned into joint targets by damped-least-squares IK and the joint servo
-    setpoints are interpolated over the 20 physics substeps (5 ms each) of a control step.
+    setpoints are interpolated over the 16 physics substeps (6.25 ms each) of a control step.
 
     Observation (obs_type): "state" -> {"agent_pos": (14,) TCP position (3), TCP orientation (4, w x y z,
     relative to the neutral fingers-down pose, so (1, 0, 0, 0) at home; w >= 0), TCP linear velocity (3),

@@ -25,7 +25,9 @@ EE_SITE = "tcp"
 NEUTRAL_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
 MAX_GRIPPER_WIDTH = 0.08
 
-PHYSICS_TIMESTEP = 0.005
+# 16 substeps per 10 Hz control step. MuJoCo keeps every constraint's time constant >= 2 timesteps, so
+# the parts' and the thread's 4 ms solref act as 12.5 ms.
+PHYSICS_TIMESTEP = 0.00625
 CONTROL_HZ = 10
 
 _SCENE_TEMPLATE = """

@@ -233,9 +233,15 @@ class Push(Skill):
         return g
 
     def retreat(self) -> Goal:
+        # Back off 3 cm at pushing height first, then rise: rising while the pads still press the part
+        # against a wall drags it up by friction and drops it back out of the corner.
         if self.ex.t == 1:
-            self.retreat_to = np.array([*(self.ex.tcp_pos()[:2] - 0.03 * self.u), self.z_safe])
-        g = Goal(self.retreat_to, self.heading, CLOSE, 0.025)
+            self.back_xy, self.backed_off = self.ex.tcp_pos()[:2] - 0.03 * self.u, False
+        if not self.backed_off:
+            g = Goal(np.array([*self.back_xy, Z_PUSH]), self.heading, CLOSE, 0.025)
+            self.backed_off = self.ex.target_reached(g, tol=0.01)
+            return g
+        g = Goal(np.array([*self.back_xy, self.z_safe]), self.heading, CLOSE, 0.025)
         if self.ex.target_reached(g, tol=0.02):
             self.ex.go(_resolve(self.then))
         return g

@@ -47,25 +47,25 @@
       <geom class="panda_visual" mesh="link0_dark" material="panda_dark"/>
       <body name="panda_link1" pos="0 0 0.333" gravcomp="1">
         <inertial pos="3.875e-03 2.081e-03 -4.762e-02" mass="4.970684" fullinertia="7.0337e-01 7.0661e-01 9.1170e-03 -1.3900e-04 6.7720e-03 1.9169e-02"/>
-        <joint name="panda_joint1" axis="0 0 1" range="-2.897 2.897" damping="0.0665" frictionloss="0.2450" armature="0.1"/>
+        <joint name="panda_joint1" axis="0 0 1" range="-2.897 2.897" damping="0.0665" armature="0.1"/>
         <geom class="panda_visual" mesh="link1_white" material="panda_white"/>
         <body name="panda_link2" quat="1 -1 0 0" gravcomp="1">
           <inertial pos="-3.141e-03 -2.872e-02 3.495e-03" mass="0.646926" fullinertia="7.9620e-03 2.8110e-02 2.5995e-02 -3.9250e-03 1.0254e-02 7.0400e-04"/>
-          <joint name="panda_joint2" axis="0 0 1" range="-1.7627 1.7627" damping="0.1987" frictionloss="0.1523" armature="0.1"/>
+          <joint name="panda_joint2" axis="0 0 1" range="-1.7627 1.7627" damping="0.1987" armature="0.1"/>
           <geom class="panda_visual" mesh="link2_white" material="panda_white"/>
           <body name="panda_link3" pos="0 -0.316 0" quat="1 1 0 0" gravcomp="1">
             <inertial pos="2.7518e-02 3.9252e-02 -6.6502e-02" mass="3.228604" fullinertia="3.7242e-02 3.6155e-02 1.0830e-02 -4.7610e-03 -1.1396e-02 -1.2805e-02"/>
-            <joint name="panda_joint3" axis="0 0 1" range="-2.897 2.897" damping="0.0399" frictionloss="0.1827" armature="0.1"/>
+            <joint name="panda_joint3" axis="0 0 1" range="-2.897 2.897" damping="0.0399" armature="0.1"/>
             <geom class="panda_visual" mesh="link3_white" material="panda_white"/>
             <geom class="panda_visual" mesh="link3_dark" material="panda_dark"/>
             <body name="panda_link4" pos="0.0825 0 0" quat="1 1 0 0" gravcomp="1">
               <inertial pos="-5.317e-02 1.04419e-01 2.7454e-02" mass="3.587895" fullinertia="2.5853e-02 1.9552e-02 2.8323e-02 7.7960e-03 -1.3320e-03 8.6410e-03"/>
-              <joint name="panda_joint4" axis="0 0 1" range="-3.0717 -0.0698" damping="0.2257" frictionloss="0.3591" armature="0.1"/>
+              <joint name="panda_joint4" axis="0 0 1" range="-3.0717 -0.0698" damping="0.2257" armature="0.1"/>
               <geom class="panda_visual" mesh="link4_white" material="panda_white"/>
               <geom class="panda_visual" mesh="link4_dark" material="panda_dark"/>
               <body name="panda_link5" pos="-0.0825 0.384 0" quat="1 -1 0 0" gravcomp="1">
                 <inertial pos="-1.1953e-02 4.1065e-02 -3.8437e-02" mass="1.225946" fullinertia="3.5549e-02 2.9474e-02 8.6270e-03 -2.1170e-03 -4.0370e-03 2.2900e-04"/>
-                <joint name="panda_joint5" axis="0 0 1" range="-2.897 2.897" damping="0.1023" frictionloss="0.2669" armature="0.1"/>
+                <joint name="panda_joint5" axis="0 0 1" range="-2.897 2.897" damping="0.1023" armature="0.1"/>
                 <geom class="panda_visual" mesh="link5_white" material="panda_white"/>
                 <geom class="panda_visual" mesh="link5_dark" material="panda_dark"/>
                 <geom class="panda_collision" type="capsule" fromto="0 0.08 -0.02 0 0.08 -0.12" size="0.035"/>
@@ -73,13 +73,13 @@
                 <body name="panda_link6" quat="1 1 0 0" gravcomp="1">
                   <inertial pos="6.0149e-02 -1.4117e-02 -1.0517e-02" mass="1.666555" fullinertia="1.9640e-03 4.3540e-03 5.4330e-03 1.0900e-04 -1.1580e-03 3.4100e-04"/>
                   <!-- the upstream model has damping="-0.0132" here (energy injecting); made positive -->
-                  <joint name="panda_joint6" axis="0 0 1" range="-0.0174 3.7524" damping="0.0132" frictionloss="0.1658" armature="0.1"/>
+                  <joint name="panda_joint6" axis="0 0 1" range="-0.0174 3.7524" damping="0.0132" armature="0.1"/>
                   <geom class="panda_visual" mesh="link6_white" material="panda_white"/>
                   <geom class="panda_visual" mesh="link6_dark" material="panda_dark"/>
                   <geom class="panda_collision" type="capsule" fromto="0 0 -0.03 0.09 0 -0.03" size="0.045"/>
                   <body name="panda_link7" pos="0.088 0 0" quat="1 1 0 0" gravcomp="1">
                     <inertial pos="1.0517e-02 -4.252e-03 6.1597e-02" mass="7.35522e-01" fullinertia="1.2516e-02 1.0027e-02 4.8150e-03 -4.2800e-04 -1.1960e-03 -7.4100e-04"/>
-                    <joint name="panda_joint7" axis="0 0 1" range="-2.897 2.897" damping="0.0638" frictionloss="1.2109" armature="0.1"/>
+                    <joint name="panda_joint7" axis="0 0 1" range="-2.897 2.897" damping="0.0638" armature="0.1"/>
                     <geom class="panda_visual" mesh="link7_white" material="panda_white"/>
                     <geom class="panda_visual" mesh="link7_dark" material="panda_dark"/>
                     <geom class="panda_collision" type="cylinder" pos="0 0 0.075" size="0.045 0.03"/>
