@@ -67,6 +67,7 @@ KNOB_HALF_LENGTH = 0.018
 KNOB_CENTRE = SHADE_HALF_HEIGHT + 2 * TOP_PLATE_HALF + KNOB_HALF_LENGTH
 HOOD_TOP = KNOB_CENTRE + KNOB_HALF_LENGTH  # knob top, from the hood origin
 SHADE_OUTER = SHADE_INNER + 2 * SHADE_WALL_HALF
+RIM_FOOT_LIFT = 0.001  # the shade's panels end this far above its rim (see _shade_panels)
 
 # Collision bits (contype, conaffinity). The scene's table is contype 1 / conaffinity 3 and the robot
 # 2 / 1. The foot's cylinder does not touch the table (see tasks.base.round_foot_mjcf).
@@ -96,13 +97,27 @@ def _collar_boxes() -> list[tuple[tuple[float, float, float], tuple[float, float
 
 
 def _shade_panels() -> list[tuple[tuple[float, float, float], float, tuple[float, float, float]]]:
-    """(centre, heading, half size) of the eight panels of the octagonal shade."""
+    """(centre, heading, half size) of the eight panels of the octagonal shade.
+
+    The panels stop RIM_FOOT_LIFT above the rim: the hood stands on `_rim_feet` (a box standing on a
+    plane makes four contacts, so eight panels on the table were ~28 contacts, most of the lamp's
+    physics time); tipped over, the panels touch whatever it lies on as before.
+    """
     r = SHADE_INNER + SHADE_WALL_HALF
     half_width = np.tan(np.pi / 8) * SHADE_OUTER
+    half_height = SHADE_HALF_HEIGHT - RIM_FOOT_LIFT / 2
     return [
-        ((r * np.cos(a), r * np.sin(a), 0.0), a, (SHADE_WALL_HALF, half_width, SHADE_HALF_HEIGHT))
+        ((r * np.cos(a), r * np.sin(a), RIM_FOOT_LIFT / 2), a, (SHADE_WALL_HALF, half_width, half_height))
         for a in np.arange(8) * np.pi / 4
     ]
+
+
+def _rim_feet() -> list[tuple[float, float, float]]:
+    """Centres of the eight invisible spheres (radius SHADE_WALL_HALF) under the panels' middles that
+    carry the hood on its rim (sphere bottoms at the rim, -SHADE_HALF_HEIGHT): one contact each."""
+    r = SHADE_INNER + SHADE_WALL_HALF
+    z = -SHADE_HALF_HEIGHT + SHADE_WALL_HALF
+    return [(r * np.cos(a), r * np.sin(a), z) for a in np.arange(8) * np.pi / 4]
 
 
 def _box(c, s, extra: str = "") -> str:
@@ -136,6 +151,10 @@ class LampTask(AssemblyTask):
         shade = "\n".join(
             _box(c, s, f'euler="0 0 {a:.5f}" material="hood_mat" mass="0.012"') for c, a, s in _shade_panels()
         )
+        feet = "\n".join(
+            f'<geom type="sphere" pos="{x:.5f} {y:.5f} {z:.5f}" size="{SHADE_WALL_HALF}" mass="0" group="3" rgba="0 0 0 0"/>'
+            for x, y, z in _rim_feet()
+        )
         return f"""
 <mujoco>
   <asset>
@@ -162,6 +181,7 @@ class LampTask(AssemblyTask):
     <body name="lamp_hood" pos="{HOOD_NOMINAL[0]} {HOOD_NOMINAL[1]} {SHADE_HALF_HEIGHT}" childclass="lamp">
       <freejoint name="lamp_hood_free"/>
       {shade}
+      {feet}
       <geom name="hood_top" type="cylinder" pos="0 0 {SHADE_HALF_HEIGHT + TOP_PLATE_HALF}" size="{SHADE_OUTER} {TOP_PLATE_HALF}" mass="0.02" material="hood_mat"/>
       <geom name="hood_knob" type="cylinder" pos="0 0 {KNOB_CENTRE}" size="{KNOB_RADIUS} {KNOB_HALF_LENGTH}" mass="0.015" material="lamp_metal" friction="1.0 0.01 0.001"/>
     </body>
