@@ -52,9 +52,11 @@ def measure(settings, min_steps: int) -> dict:
             while not done and steps < min_steps:
                 t0 = time.perf_counter()
                 action = expert.act(obs)
-                t1, c1 = time.perf_counter(), time.thread_time()
+                c1 = time.thread_time()  # outside the wall-clock interval (it costs ~1.5 us)
+                t1 = time.perf_counter()
                 obs, _, terminated, truncated, _ = env.step(action)
-                t2, c2 = time.perf_counter(), time.thread_time()
+                t2 = time.perf_counter()
+                c2 = time.thread_time()
                 expert_s += t1 - t0
                 step_s += t2 - t1
                 step_cpu_s += c2 - c1

@@ -67,13 +67,16 @@ def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> str:
 
 
 def _merge_mjcf(scene: ET.Element, fragment: ET.Element) -> None:
-    """Append the children of each top-level section of `fragment` to the same section of `scene`."""
+    """Append the children of each top-level section of `fragment` to the same section of `scene`; the
+    attributes of an `<option>` section override the scene's (e.g. a task's solver settings)."""
     for section in fragment:
         if section.tag == "compiler":
             continue
         target = scene.find(section.tag)
         if target is None:
             target = ET.SubElement(scene, section.tag)
+        if section.tag == "option":
+            target.attrib.update(section.attrib)
         target.extend(list(section))
 
 

@@ -97,8 +97,11 @@ class OneLegTask(AssemblyTask):
         equalities = "\n".join(t.mjcf_equality() for t in self.threads)
         # Collision bits: 1 parts and table, 2 robot, 4 fixture vs the tabletop's outline box (so the
         # fixture touches one box instead of every slab box: far fewer contacts), 8 fixture vs the leg.
+        # Sparse constraint Jacobians: measured ~9% less physics time than dense in this scene (few contacts;
+        # the four threads' followers add 8 DOFs that most constraint rows do not touch).
         return f"""
 <mujoco>
+  <option jacobian="sparse"/>
   <asset>
     <material name="furniture_wood" rgba="0.85 0.75 0.6 1"/>
     <material name="leg_mat" rgba="0.75 0.62 0.45 1"/>
