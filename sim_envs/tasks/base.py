@@ -190,9 +190,10 @@ class ScrewThread:
     max_offset: float = 0.004
     friction: float = 0.03
     # Near-hard impedance for the helix and the weld: with MuJoCo's default (0.9 .. 0.95) both are springs,
-    # a part sank ~5 mm without turning and its own weight lifted it 5 mm out of its seat; this keeps both
-    # within ~0.5 mm (the timestep is too coarse for a stiffer solref).
-    solimp: tuple[float, ...] = (0.99, 0.999, 0.001, 0.5, 2.0)
+    # a part sank ~5 mm without turning and its own weight lifted it 5 mm out of its seat. The timestep is
+    # too coarse for a stiffer solref (MuJoCo keeps time constants >= 2 timesteps); at 6.25 ms this keeps
+    # a round_table base pulled up with 5 N within 1.6 mm of its seat (0.99 .. 0.999 let it rise 1.9 mm).
+    solimp: tuple[float, ...] = (0.995, 0.9995, 0.001, 0.5, 2.0)
 
     @property
     def follower(self) -> str:
