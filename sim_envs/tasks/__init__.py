@@ -1,6 +1,7 @@
 """Assembly task registry: task name -> AssemblyTask subclass."""
 
 from sim_envs.tasks.base import AssemblyTask
+from sim_envs.tasks.cabinet import CabinetTask
 from sim_envs.tasks.lamp import LampTask
 from sim_envs.tasks.one_leg import OneLegTask
 from sim_envs.tasks.round_table import RoundTableTask
@@ -9,6 +10,7 @@ TASKS: dict[str, type[AssemblyTask]] = {
     OneLegTask.name: OneLegTask,
     LampTask.name: LampTask,
     RoundTableTask.name: RoundTableTask,
+    CabinetTask.name: CabinetTask,
 }
 
 
