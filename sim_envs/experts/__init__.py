@@ -1,11 +1,17 @@
 """Scripted experts: `make_expert(env, failure_mode=None, seed=None)` for the env's task."""
 
 from sim_envs.experts.base import FAILURE_MODES, Expert
+from sim_envs.experts.cabinet import CabinetExpert
 from sim_envs.experts.lamp import LampExpert
 from sim_envs.experts.one_leg import OneLegExpert
 from sim_envs.experts.round_table import RoundTableExpert
 
-EXPERTS: dict[str, type[Expert]] = {"one_leg": OneLegExpert, "lamp": LampExpert, "round_table": RoundTableExpert}
+EXPERTS: dict[str, type[Expert]] = {
+    "one_leg": OneLegExpert,
+    "lamp": LampExpert,
+    "round_table": RoundTableExpert,
+    "cabinet": CabinetExpert,
+}
 
 
 def make_expert(env, failure_mode: str | None = None, seed: int | None = None) -> Expert:

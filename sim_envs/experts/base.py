@@ -5,6 +5,7 @@ Skills (one per phase type; each a few stages, state names "<skill name>_<stage>
     pushes a part through its centre along `direction` until it reaches `goal_xy` (fixture corner).
   - `Grasp(name, point, held, lift_z, then)`: above -> down -> close -> lift, top-down at `point`;
     retried (without a failure mode) while `held()` is false after the lift.
+    Grasp, Carry and ThreadInsert take a hand `heading` (default 0: fingers close along world y).
   - `Carry(name, point, held, target_xy, lower_z, then)`: carry -> lower; brings `point` on the held
     part over `target_xy` (at the current or a given travel height), then lowers it to `lower_z`.
   - `ThreadInsert(name, point, held, target_xy, floor_z, engaged, then, give_up, retry)`: insert;
@@ -34,6 +35,7 @@ from typing import ClassVar
 import numpy as np
 
 from sim_envs.env import MAX_ROTATION, POSITION_SCALE
+from sim_envs.robot import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat, yaw_quat
 from sim_envs.tasks.base import ScrewThread, wrap_angle, yaw_of
 
 FAILURE_MODES = ("noise_burst", "missed_grasp", "dropped_grasp", "misalignment", "early_stop", "skip_phase")
@@ -41,6 +43,7 @@ FAILURE_MODES = ("noise_burst", "missed_grasp", "dropped_grasp", "misalignment",
 OPEN, CLOSE = -1.0, 1.0
 Z_PUSH = 0.013  # TCP height while pushing: fingertips 4 mm above the table
 PAD_HALF = 0.012  # finger pad half thickness in the pushing direction
+FINGERTIP_BELOW_TCP = 0.009  # the pads' lower ends, below the TCP along the fingers
 
 Next = str | Callable[[], str | None] | None
 
@@ -51,6 +54,16 @@ class Goal:
     yaw: float
     gripper: float
     max_step: float = 0.02  # m per control step
+    tilt: float = 0.0  # rad the fingers lean from vertical towards the hand's +x (its heading direction)
+
+
+def _orientation(goal: Goal) -> np.ndarray:
+    """The goal's TCP orientation relative to the neutral pose: heading about z, then the tilt."""
+    return quat_mul(yaw_quat(goal.yaw), np.array([np.cos(goal.tilt / 2), 0.0, -np.sin(goal.tilt / 2), 0.0]))
+
+
+def _level(rel: np.ndarray) -> bool:
+    return abs(rel[1]) < 1e-9 and abs(rel[2]) < 1e-9
 
 
 class Expert:
@@ -129,10 +142,15 @@ class Expert:
         dist = np.linalg.norm(step)
         if dist > goal.max_step:
             step *= goal.max_step / dist
-        dyaw = np.clip(wrap_angle(goal.yaw - yaw_of(target_rel)), -MAX_ROTATION, MAX_ROTATION)
         action = np.empty(8)
         action[:3] = np.clip(step / POSITION_SCALE, -1.0, 1.0)
-        action[3:7] = [np.cos(dyaw / 2), 0.0, 0.0, np.sin(dyaw / 2)]
+        if goal.tilt == 0.0 and _level(target_rel):  # a turn about z only: the common case
+            dyaw = np.clip(wrap_angle(goal.yaw - yaw_of(target_rel)), -MAX_ROTATION, MAX_ROTATION)
+            action[3:7] = [np.cos(dyaw / 2), 0.0, 0.0, np.sin(dyaw / 2)]
+        else:
+            rotvec = quat_to_rotvec(quat_mul(_orientation(goal), quat_conj(target_rel)))
+            angle = np.linalg.norm(rotvec)
+            action[3:7] = rotvec_to_quat(rotvec * min(1.0, MAX_ROTATION / max(angle, 1e-12)))
         action[7] = goal.gripper
         return action
 
@@ -143,11 +161,11 @@ class Expert:
     def target_reached(self, goal: Goal, tol: float = 0.004, yaw_tol: float = 0.05) -> bool:
         target_pos, target_rel = self.env.tcp_target
         tcp = self.tcp_pos()
-        return bool(
-            np.linalg.norm(goal.pos - target_pos) < 1e-4
-            and np.linalg.norm(goal.pos - tcp) < tol
-            and abs(wrap_angle(goal.yaw - yaw_of(target_rel))) < yaw_tol
-        )
+        if goal.tilt == 0.0 and _level(target_rel):
+            turned = abs(wrap_angle(goal.yaw - yaw_of(target_rel))) < yaw_tol
+        else:
+            turned = np.linalg.norm(quat_to_rotvec(quat_mul(_orientation(goal), quat_conj(target_rel)))) < yaw_tol
+        return bool(np.linalg.norm(goal.pos - target_pos) < 1e-4 and np.linalg.norm(goal.pos - tcp) < tol and turned)
 
     def hold_still(self, gripper: float) -> Goal:
         """Hold the controller's target as it was when this state began."""
@@ -178,6 +196,13 @@ def _resolve(then: Next) -> str | None:
     return then() if callable(then) else then
 
 
+Heading = float | Callable[[], float]
+
+
+def _heading(heading: Heading) -> float:
+    return float(heading()) if callable(heading) else float(heading)
+
+
 class Skill:
     """A phase type of an expert's script: `stages` are methods returning the stage's Goal."""
 
@@ -195,30 +220,38 @@ class Push(Skill):
 
     The contact point is re-aimed every step: `reach()` is the distance from the part's centre to its
     face opposite the push (it may depend on the part's heading), `settled()` an extra condition for
-    the push to be done (e.g. a square part squared against the wall).
+    the push to be done (e.g. a square part squared against the wall). Parts taller than the fingers
+    (about 5 cm: the hand itself would hit them first) are pushed with the hand tilted by `tilt` so the
+    fingertips lead; the hand's +x must then point along the push (heading = the push's direction).
     """
 
     stages = ("above", "down", "push", "retreat")
 
     def __init__(self, expert, name, *, part_xy: Callable[[], np.ndarray], reach: Callable[[], float],
                  direction, heading: float, goal_xy, then: Next, z_safe: float, standoff: float = 0.02,
-                 settled: Callable[[], bool] = lambda: True, timeout: int = 80):
+                 settled: Callable[[], bool] = lambda: True, timeout: int = 80, tilt: float = 0.0):
         super().__init__(expert, name)
         self.part_xy, self.reach, self.settled = part_xy, reach, settled
         self.u, self.heading, self.goal_xy = np.asarray(direction, float), heading, np.asarray(goal_xy, float)
         self.then, self.z_safe, self.standoff, self.timeout = then, z_safe, standoff, timeout
+        self.tilt = tilt
+        # How far the pads lead the TCP along the push, and the TCP height that keeps their lowest
+        # corner 4 mm above the table (Z_PUSH and PAD_HALF for an upright hand).
+        c, s = np.cos(tilt), np.sin(tilt)
+        self.pad_lead = PAD_HALF * c + FINGERTIP_BELOW_TCP * s
+        self.z_push = Z_PUSH + PAD_HALF * s + FINGERTIP_BELOW_TCP * (c - 1.0)
 
     def _start(self, z: float) -> np.ndarray:
-        return np.array([*(self.part_xy() - self.u * (self.reach() + PAD_HALF + self.standoff)), z])
+        return np.array([*(self.part_xy() - self.u * (self.reach() + self.pad_lead + self.standoff)), z])
 
     def above(self) -> Goal:
-        g = Goal(self._start(self.z_safe), self.heading, CLOSE, 0.025)
+        g = Goal(self._start(self.z_safe), self.heading, CLOSE, 0.025, self.tilt)
         if self.ex.target_reached(g, tol=0.01):
             self.go("down")
         return g
 
     def down(self) -> Goal:
-        g = Goal(self._start(Z_PUSH), self.heading, CLOSE, 0.025)
+        g = Goal(self._start(self.z_push), self.heading, CLOSE, 0.025, self.tilt)
         if self.ex.target_reached(g, tol=0.005):
             self.go("push")
         return g
@@ -227,7 +260,8 @@ class Push(Skill):
         xy = self.part_xy()
         remaining = float((self.goal_xy - xy) @ self.u)
         press = 0.01 if remaining > 0.01 else 0.004
-        g = Goal(np.array([*(xy - self.u * (self.reach() + PAD_HALF - press)), Z_PUSH]), self.heading, CLOSE, 0.01)
+        g = Goal(np.array([*(xy - self.u * (self.reach() + self.pad_lead - press)), self.z_push]), self.heading,
+                 CLOSE, 0.01, self.tilt)
         if (remaining < 0.003 and self.settled() and self.ex.t > 3) or self.ex.t > self.timeout:
             self.go("retreat")
         return g
@@ -238,7 +272,7 @@ class Push(Skill):
         if self.ex.t == 1:
             self.back_xy, self.backed_off = self.ex.tcp_pos()[:2] - 0.03 * self.u, False
         if not self.backed_off:
-            g = Goal(np.array([*self.back_xy, Z_PUSH]), self.heading, CLOSE, 0.025)
+            g = Goal(np.array([*self.back_xy, self.z_push]), self.heading, CLOSE, 0.025, self.tilt)
             self.backed_off = self.ex.target_reached(g, tol=0.01)
             return g
         g = Goal(np.array([*self.back_xy, self.z_safe]), self.heading, CLOSE, 0.025)
@@ -248,26 +282,27 @@ class Push(Skill):
 
 
 class Grasp(Skill):
-    """Top-down grasp with the fingers closing along world y: reach above `point()` (TCP goal), descend,
-    close, lift to `lift_z`; retried up to `max_tries` times (without a failure mode) if not `held()`."""
+    """Top-down grasp at hand `heading` (0: the fingers close along world y; a number or a callable):
+    reach above `point()` (TCP goal), descend, close, lift to `lift_z`; retried up to `max_tries` times
+    (without a failure mode) if not `held()`."""
 
     stages = ("above", "down", "close", "lift")
 
     def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
-                 lift_z: float, then: Next, z_safe: float, max_tries: int):
+                 lift_z: float, then: Next, z_safe: float, max_tries: int, heading: Heading = 0.0):
         super().__init__(expert, name)
-        self.point, self.held, self.lift_z, self.then = point, held, lift_z, then
+        self.point, self.held, self.lift_z, self.then, self.heading = point, held, lift_z, then, heading
         self.z_safe, self.max_tries, self.tries = z_safe, max_tries, 0
 
     def above(self) -> Goal:
         p = self.point()
-        g = Goal(np.array([p[0], p[1], max(p[2] + 0.07, self.z_safe)]), 0.0, OPEN, 0.025)
+        g = Goal(np.array([p[0], p[1], max(p[2] + 0.07, self.z_safe)]), _heading(self.heading), OPEN, 0.025)
         if self.ex.target_reached(g, tol=0.01):
             self.go("down")
         return g
 
     def down(self) -> Goal:
-        g = Goal(self.point(), 0.0, OPEN, 0.015)
+        g = Goal(self.point(), _heading(self.heading), OPEN, 0.015)
         if self.ex.target_reached(g, tol=0.004):
             self.go("close")
         return g
@@ -280,7 +315,7 @@ class Grasp(Skill):
 
     def lift(self) -> Goal:
         target, _ = self.ex.env.tcp_target
-        g = Goal(np.array([target[0], target[1], self.lift_z]), 0.0, CLOSE, 0.02)
+        g = Goal(np.array([target[0], target[1], self.lift_z]), _heading(self.heading), CLOSE, 0.02)
         if self.ex.target_reached(g, tol=0.01):
             self.tries += 1
             if self.ex.recover and not self.held() and self.tries < self.max_tries:
@@ -293,8 +328,8 @@ class Grasp(Skill):
 class Carry(Skill):
     """Carry the held part so its `point()` comes over `target_xy()`, then lower it to `lower_z()`.
 
-    The carry keeps the TCP at `travel_z` (None: the height it starts at); the lowering ends when the
-    goal is reached within `lower_tol` or after `lower_timeout` steps.
+    The carry keeps the TCP at `travel_z` (None: the height it starts at) and turns the hand to
+    `heading`; the lowering ends when the goal is reached within `lower_tol` or after `lower_timeout` steps.
     """
 
     stages = ("carry", "lower")
@@ -302,8 +337,9 @@ class Carry(Skill):
     def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
                  target_xy: Callable[[], np.ndarray], lower_z: Callable[[], float], then: Next,
                  travel_z: float | None = None, lower_step: float = 0.015, lower_tol: float = 0.004,
-                 lower_timeout: int = 40):
+                 lower_timeout: int = 40, heading: Heading = 0.0):
         super().__init__(expert, name)
+        self.heading = heading
         self.point, self.held, self.target_xy, self.lower_z, self.then = point, held, target_xy, lower_z, then
         self.travel_z, self.lower_step, self.lower_tol, self.lower_timeout = travel_z, lower_step, lower_tol, lower_timeout
 
@@ -311,7 +347,7 @@ class Carry(Skill):
         ex = self.ex
         z = ex.env.tcp_target[0][2] if self.travel_z is None else self.travel_z
         p = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), 0.0)
-        g = Goal(np.array([p[0], p[1], z]), 0.0, ex.carry_gripper(self.name), 0.02)
+        g = Goal(np.array([p[0], p[1], z]), _heading(self.heading), ex.carry_gripper(self.name), 0.02)
         if ex.target_reached(g, tol=0.006) or ex.t > 60:
             self.go("lower")
         return g
@@ -319,7 +355,7 @@ class Carry(Skill):
     def lower(self) -> Goal:
         ex = self.ex
         goal = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), self.lower_z())
-        g = Goal(goal, 0.0, ex.carry_gripper(self.name), self.lower_step)
+        g = Goal(goal, _heading(self.heading), ex.carry_gripper(self.name), self.lower_step)
         if ex.target_reached(g, tol=self.lower_tol) or ex.t > self.lower_timeout:
             ex.go(_resolve(self.then))
         return g
@@ -328,14 +364,17 @@ class Carry(Skill):
 class ThreadInsert(Skill):
     """Press the held part's bottom `point()` onto the hole floor at (`target_xy()`, `floor_z()`) until
     `engaged()`; after 40 steps without engagement retry from state `retry` (up to `max_tries`), then
-    `give_up`. The goal never runs more than `max_press` below the TCP (None: no limit)."""
+    `give_up`. The goal never runs more than `max_press` below the TCP (None: no limit). Also suits any
+    mechanism that engages when a part is pressed into place (e.g. a rail's entrance)."""
 
     stages = ("insert",)
 
     def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
                  target_xy: Callable[[], np.ndarray], floor_z: Callable[[], float], engaged: Callable[[], bool],
-                 then: Next, give_up: Next, retry: str, max_tries: int, max_press: float | None = None):
+                 then: Next, give_up: Next, retry: str, max_tries: int, max_press: float | None = None,
+                 heading: Heading = 0.0):
         super().__init__(expert, name)
+        self.heading = heading
         self.point, self.held, self.target_xy, self.floor_z, self.engaged = point, held, target_xy, floor_z, engaged
         self.then, self.give_up, self.retry, self.max_tries, self.max_press = then, give_up, retry, max_tries, max_press
         self.tries = 0
@@ -345,7 +384,7 @@ class ThreadInsert(Skill):
         goal = ex.carried_goal(self.name, self.point(), self.held(), self.target_xy(), self.floor_z() - 0.002)
         if self.max_press is not None:  # press gently: never command far below the TCP
             goal[2] = max(goal[2], ex.tcp_pos()[2] - self.max_press)
-        g = Goal(goal, 0.0, ex.carry_gripper(self.name), 0.003)
+        g = Goal(goal, _heading(self.heading), ex.carry_gripper(self.name), 0.003)
         if self.engaged():
             ex.go(_resolve(self.then))
         elif ex.t > 40:
@@ -357,14 +396,21 @@ class ThreadInsert(Skill):
 class Screw(Skill):
     """Screw the inserted part in: open, turn the hand back to `yaw_start`, regrasp, turn clockwise to
     `yaw_end` while descending along the planned helix (pitch / 2pi per radian, from the regrasp
-    height: the part's own height lags), repeated until one of `threads` is seated or `max_turns`."""
+    height: the part's own height lags), repeated until one of `threads` is seated or `max_turns`.
+
+    For parts that are not round: `regrasp_yaw()` (instead of `yaw_start`) gives the heading to regrasp
+    at (e.g. the largest heading below `yaw_start` at which the fingers fit the part's flats), and the
+    open hand rises by `regrasp_lift` while it turns back, so the fingers clear the part's corners. The
+    hand turns back monotonically, so a range wider than 180 degrees is fine."""
 
     stages = ("open", "rotate_back", "close", "turn")
 
     def __init__(self, expert, name, *, threads: Sequence[ScrewThread], then: Next, yaw_start: float = 2.2,
-                 yaw_end: float = -0.6, yaw_step: float = 0.25, max_turns: int = 5):
+                 yaw_end: float = -0.6, yaw_step: float = 0.25, max_turns: int = 5,
+                 regrasp_yaw: Callable[[], float] | None = None, regrasp_lift: float = 0.0):
         # The default heading range of one turn keeps joint 7 within its limits.
         super().__init__(expert, name)
+        self.regrasp_yaw, self.regrasp_lift = regrasp_yaw, regrasp_lift
         self.threads, self.then, self.max_turns = threads, then, max_turns
         self.yaw_start, self.yaw_end, self.yaw_step = yaw_start, yaw_end, yaw_step
         self.turns = 0
@@ -381,13 +427,19 @@ class Screw(Skill):
         return g
 
     def rotate_back(self) -> Goal:
-        g = Goal(self.anchor, self.yaw_start, OPEN)
-        if self.ex.target_reached(g, tol=0.01, yaw_tol=0.03) or self.ex.t > 30:
+        if self.ex.t == 1:
+            self.regrasp_at = self.yaw_start if self.regrasp_yaw is None else self.regrasp_yaw()
+        yaw_now = yaw_of(self.ex.env.tcp_target[1])
+        # Step towards the regrasp heading without wrapping: the short way round may be the wrong way.
+        yaw = min(yaw_now + MAX_ROTATION, self.regrasp_at) if yaw_now < self.regrasp_at else self.regrasp_at
+        g = Goal(self.anchor + [0.0, 0.0, self.regrasp_lift], yaw, OPEN)
+        done = Goal(g.pos, self.regrasp_at, OPEN)
+        if self.ex.target_reached(done, tol=0.01, yaw_tol=0.03) or self.ex.t > 30:
             self.go("close")
         return g
 
     def close(self) -> Goal:
-        g = Goal(self.anchor, self.yaw_start, CLOSE)
+        g = Goal(self.anchor, self.regrasp_at, CLOSE)
         if self.ex.t >= 5:
             target, rel = self.ex.env.tcp_target
             self.turn_start = (target, yaw_of(rel))

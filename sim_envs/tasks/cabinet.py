@@ -47,15 +47,16 @@ import mujoco
 import numpy as np
 
 from sim_envs.tasks.base import (
+    FIXTURE_BACK_X,
+    FIXTURE_RIGHT_Y,
     ORIENTATION_COSINE,
     POSITION_TOLERANCE,
     AssemblyTask,
     ScrewThread,
+    fixture_mjcf,
+    furniture_default_mjcf,
     wrap_angle,
-    yaw_of,
 )
-from sim_envs.tasks.lamp import THREAD_SOLIMP, fixture_mjcf
-from sim_envs.tasks.one_leg import FIXTURE_BACK_X, FIXTURE_RIGHT_Y
 
 # ----- body (frame at the centre of its main box) -------------------------------------------------
 BODY_HALF = np.array([0.035, 0.07, 0.05])  # depth, width, height
@@ -64,6 +65,10 @@ HOLE_DEPTH = 0.02
 LIP_HALF_HEIGHT = 0.0025
 LIP_DEPTH = 0.011  # how far the lips stand out of the front face
 DOOR_GAP = 0.001  # clearance between a door and the front face, and between a door and each lip
+# The invisible outline box the body touches the table and the walls with: it spans the lips too, so a
+# door's weight acts inside the body's footprint.
+OUTLINE_CENTRE = np.array([-LIP_DEPTH / 2, 0.0, 0.0])
+OUTLINE_HALF = np.array([BODY_HALF[0] + LIP_DEPTH / 2, BODY_HALF[1], BODY_HALF[2]])
 
 # ----- doors (frame at the panel's centre; installed, its axes are the body's) -----------------------
 DOOR_HALF = np.array([0.004, 0.034, BODY_HALF[2] - 2 * LIP_HALF_HEIGHT - DOOR_GAP])
@@ -78,6 +83,7 @@ PEG_RADIUS = 0.0125
 PEG_HALF_LENGTH = 0.0075
 TOP_TO_PEG_END = TOP_HALF[2] + 2 * PEG_HALF_LENGTH
 THREAD_PITCH = 0.008
+THREAD_HINGE_ARMATURE = 0.005  # kg m^2
 
 # ----- stands (fixtures the doors and the top are presented in) --------------------------------------
 STAND_BASE = 0.003  # floor thickness under a door's slot
@@ -97,11 +103,12 @@ UPRIGHT = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 CORNER_LYING = np.array([FIXTURE_BACK_X - BODY_HALF[2], FIXTURE_RIGHT_Y + BODY_HALF[0], BODY_HALF[1]])
 CORNER_UPRIGHT = np.array([FIXTURE_BACK_X - BODY_HALF[1], FIXTURE_RIGHT_Y + BODY_HALF[0], BODY_HALF[2]])
 
-BODY_NOMINAL = np.array([0.48, 0.07])
+BODY_NOMINAL = np.array([0.58, 0.12])
 DOOR_STAND_NOMINAL = {"cabinet_door_left": np.array([0.38, -0.25]), "cabinet_door_right": np.array([0.55, -0.25])}
 TOP_STAND_NOMINAL = np.array([0.36, 0.30])
 
-# Collision bits (contype, conaffinity). Scene: table (1, 3), robot (2, 1), fixture walls (4, 6).
+# Collision bits (contype, conaffinity). Scene: table (1, 3), robot (2, 1).
+WALL_BITS = (4, 6)  # fixture walls: robot, the body's outline, doors and top
 BODY_BITS = (8, 18)  # the body's boxes: robot, doors and top -- not the table, not the walls
 OUTLINE_BITS = (4, 1)  # the body's invisible outline box: the table and the walls only (few contacts)
 PART_BITS = (18, 18)  # doors and top: table, robot, walls, the body's boxes, each other, the stands
@@ -148,6 +155,8 @@ class Rail:
     entry_window: tuple[float, float] = (-0.002, 0.008)
     max_tilt: float = np.deg2rad(6.0)
     damping: float = 2.0
+    # Near-hard impedance, as ScrewThread's: with MuJoCo's default the weld is a soft spring.
+    solimp: tuple[float, ...] = ScrewThread.solimp
 
     @property
     def follower(self) -> str:
@@ -162,9 +171,10 @@ class Rail:
         </body>"""
 
     def mjcf_equality(self) -> str:
+        imp = " ".join(map(str, self.solimp))
         return f"""
-        <weld name="{self.name}_engage" body1="{self.follower}" body2="{self.part}" active="false" solref="0.004 1"/>
-        <joint name="{self.name}_latch" joint1="{self.name}_slide" polycoef="{self.travel} 0 0 0 0" active="false" solref="0.004 1"/>"""
+        <weld name="{self.name}_engage" body1="{self.follower}" body2="{self.part}" active="false" solref="0.004 1" solimp="{imp}"/>
+        <joint name="{self.name}_latch" joint1="{self.name}_slide" polycoef="{self.travel} 0 0 0 0" active="false" solref="0.004 1" solimp="{imp}"/>"""
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.model, self.data = model, data
@@ -174,8 +184,6 @@ class Rail:
         self.latch = model.equality(f"{self.name}_latch").id
         joint = model.joint(f"{self.name}_slide").id
         self.slide_qpos, self.slide_dof = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
-        for eq in (self.weld, self.latch):
-            model.eq_solimp[eq] = THREAD_SOLIMP
 
     def reset(self) -> None:
         self.data.eq_active[self.weld] = 0
@@ -275,6 +283,8 @@ class CabinetTask(AssemblyTask):
             # One full turn: the rectangular top ends at the heading it engaged at (modulo 180 deg).
             travel=THREAD_PITCH,
             pitch=THREAD_PITCH,
+            # With the default, the hand pressing the top down while regrasping squeezed the helix by 4 mm.
+            hinge_armature=THREAD_HINGE_ARMATURE,
         )
 
     # ----- model ------------------------------------------------------------------------------------
@@ -296,13 +306,11 @@ class CabinetTask(AssemblyTask):
         for side, sz in (("upper", 1), ("lower", -1)):
             c = (lip_x, 0.0, sz * (bz - LIP_HALF_HEIGHT))
             out.append(_box(f"cabinet_lip_{side}", c, (LIP_DEPTH / 2, by, LIP_HALF_HEIGHT), 'class="cabinet_body" material="rail_mat" mass="0.01"'))
-        # The outline spans the lips too, so a door's weight acts inside the body's footprint.
-        ox0, ox1 = -bx - LIP_DEPTH, bx
         out.append(
             _box(
                 "cabinet_outline",
-                ((ox0 + ox1) / 2, 0.0, 0.0),
-                ((ox1 - ox0) / 2, by, bz),
+                OUTLINE_CENTRE,
+                OUTLINE_HALF,
                 f'contype="{OUTLINE_BITS[0]}" conaffinity="{OUTLINE_BITS[1]}" group="3" rgba="0 0 0 0" mass="0"',
             )
         )
@@ -368,21 +376,12 @@ class CabinetTask(AssemblyTask):
     <material name="top_mat" rgba="0.72 0.58 0.42 1"/>
     <material name="rail_mat" rgba="0.55 0.55 0.6 1"/>
     <material name="stand_mat" rgba="0.35 0.4 0.5 1"/>
-    <material name="fixture_mat" rgba="0.25 0.3 0.4 1"/>
   </asset>
-  <default>
-    <default class="cabinet">
-      <geom contype="{PART_BITS[0]}" conaffinity="{PART_BITS[1]}" friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-    <default class="cabinet_body">
-      <geom contype="{BODY_BITS[0]}" conaffinity="{BODY_BITS[1]}" friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-    <default class="cabinet_stand">
-      <geom contype="{STAND_BITS[0]}" conaffinity="{STAND_BITS[1]}" friction="0.6 0.005 0.0001" solref="0.004 1"/>
-    </default>
-  </default>
+  {furniture_default_mjcf("cabinet", *PART_BITS)}
+  {furniture_default_mjcf("cabinet_body", *BODY_BITS)}
+  {furniture_default_mjcf("cabinet_stand", *STAND_BITS)}
   <worldbody>
-    {fixture_mjcf()}
+    {fixture_mjcf(*WALL_BITS)}
     <body name="cabinet_body" pos="{BODY_NOMINAL[0]} {BODY_NOMINAL[1]} {BODY_HALF[1]}" quat="{lying}" childclass="cabinet">
       <freejoint name="cabinet_body_free"/>
       {self._body_geoms()}
@@ -410,9 +409,6 @@ class CabinetTask(AssemblyTask):
         for rail in self.rails.values():
             rail.bind(model, data)
         self.thread.bind(model, data)
-        # Near-hard impedance, as for lamp's thread: with the default the helix and weld are soft springs.
-        for eq in (model.equality(f"{self.thread.name}_helix").id, self.thread.weld):
-            model.eq_solimp[eq] = THREAD_SOLIMP
         self.body_body, self.left_body, self.right_body, self.top_body = self.part_bodies
         self.door_bodies = {door: model.body(door).id for door in self.door_names}
         self.part_geoms = {name: self.body_geoms(b) for name, b in zip(self.part_names, self.part_bodies)}
@@ -438,7 +434,7 @@ class CabinetTask(AssemblyTask):
                 name: (p + rng.uniform(-r, r, 2), float(rng.uniform(-yaw, yaw)) if yaw else 0.0)
                 for name, p in nominal.items()
             }
-        layout = {"cabinet_body": (np.array([rng.uniform(0.42, 0.52), rng.uniform(0.02, 0.14)]), float(rng.uniform(-np.pi / 4, np.pi / 4)))}
+        layout = {"cabinet_body": (np.array([rng.uniform(0.54, 0.62), rng.uniform(0.06, 0.20)]), float(rng.uniform(-np.pi / 4, np.pi / 4)))}
         while True:
             spots = [self._sample_outside(rng) for _ in range(3)]
             if all(np.linalg.norm(a - b) > 0.17 for i, a in enumerate(spots) for b in spots[i + 1 :]):
