@@ -22,6 +22,7 @@ GYM_IDS = {
     "one_leg": "sim_envs/OneLeg-v0",
     "lamp": "sim_envs/Lamp-v0",
     "round_table": "sim_envs/RoundTable-v0",
+    "cabinet": "sim_envs/Cabinet-v0",
 }
 
 

@@ -401,21 +401,25 @@ class Screw(Skill):
     For parts that are not round: `regrasp_yaw()` (instead of `yaw_start`) gives the heading to regrasp
     at (e.g. the largest heading below `yaw_start` at which the fingers fit the part's flats), and the
     open hand rises by `regrasp_lift` while it turns back, so the fingers clear the part's corners. The
-    hand turns back monotonically, so a range wider than 180 degrees is fine."""
+    hand turns back monotonically, so a range wider than 180 degrees is fine. `seated()` (default: a
+    thread's descent within 0.3 mm of its travel) says when the part is in; a part that must also end at
+    a given heading may check its pose instead (the helix yields a little under the hand's press)."""
 
     stages = ("open", "rotate_back", "close", "turn")
 
     def __init__(self, expert, name, *, threads: Sequence[ScrewThread], then: Next, yaw_start: float = 2.2,
                  yaw_end: float = -0.6, yaw_step: float = 0.25, max_turns: int = 5,
-                 regrasp_yaw: Callable[[], float] | None = None, regrasp_lift: float = 0.0):
+                 regrasp_yaw: Callable[[], float] | None = None, regrasp_lift: float = 0.0,
+                 seated: Callable[[], bool] | None = None):
         # The default heading range of one turn keeps joint 7 within its limits.
         super().__init__(expert, name)
         self.regrasp_yaw, self.regrasp_lift = regrasp_yaw, regrasp_lift
+        self.seated = seated or self._descended
         self.threads, self.then, self.max_turns = threads, then, max_turns
         self.yaw_start, self.yaw_end, self.yaw_step = yaw_start, yaw_end, yaw_step
         self.turns = 0
 
-    def seated(self) -> bool:
+    def _descended(self) -> bool:
         return any(t.engaged and t.descent > t.travel - 3e-4 for t in self.threads)
 
     def open(self) -> Goal:
@@ -432,6 +436,8 @@ class Screw(Skill):
         yaw_now = yaw_of(self.ex.env.tcp_target[1])
         # Step towards the regrasp heading without wrapping: the short way round may be the wrong way.
         yaw = min(yaw_now + MAX_ROTATION, self.regrasp_at) if yaw_now < self.regrasp_at else self.regrasp_at
+        if self.ex.tcp_pos()[2] < self.anchor[2] + 0.8 * self.regrasp_lift:
+            yaw = yaw_now  # rise clear of the part first: turning while touching it would unscrew it
         g = Goal(self.anchor + [0.0, 0.0, self.regrasp_lift], yaw, OPEN)
         done = Goal(g.pos, self.regrasp_at, OPEN)
         if self.ex.target_reached(done, tol=0.01, yaw_tol=0.03) or self.ex.t > 30:

@@ -268,7 +268,8 @@ class CabinetExpert(Expert):
                          engaged=lambda: thread.engaged, then=after_insert, give_up="top_release", retry="top_lower",
                          max_tries=MAX_TRIES, max_press=0.004),
             Screw(self, "screw", threads=[thread], then="top_release", yaw_start=SCREW_YAW_START,
-                  yaw_end=SCREW_YAW_END, max_turns=MAX_SCREW_TURNS, regrasp_yaw=self._regrasp_yaw, regrasp_lift=0.012),
+                  yaw_end=SCREW_YAW_END, max_turns=MAX_SCREW_TURNS, regrasp_yaw=self._regrasp_yaw, regrasp_lift=0.012,
+                  seated=task.top_assembled),
             Release(self, "top", retreat_z=Z_SAFE),
         )
         self.go("left_above" if skip == "push" else "py_above")
@@ -277,7 +278,7 @@ class CabinetExpert(Expert):
         lead = PALM_LEAD if palm else 0.0
         return Push(self, name, part_xy=self._body_xy, reach=lambda: self._reach(direction) + lead, direction=direction,
                     heading=float(np.arctan2(direction[1], direction[0])), goal_xy=goal_xy, settled=self._squared,
-                    then=then, z_safe=Z_PUSH_SAFE, tilt=0.0 if palm else PUSH_TILT)
+                    then=then, z_safe=Z_PUSH_SAFE, tilt=0.0 if palm else PUSH_TILT, standoff=0.01)
 
     # ----- privileged state ------------------------------------------------------------------------
     @staticmethod

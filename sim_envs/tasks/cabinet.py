@@ -103,7 +103,7 @@ UPRIGHT = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 CORNER_LYING = np.array([FIXTURE_BACK_X - BODY_HALF[2], FIXTURE_RIGHT_Y + BODY_HALF[0], BODY_HALF[1]])
 CORNER_UPRIGHT = np.array([FIXTURE_BACK_X - BODY_HALF[1], FIXTURE_RIGHT_Y + BODY_HALF[0], BODY_HALF[2]])
 
-BODY_NOMINAL = np.array([0.58, 0.12])
+BODY_NOMINAL = np.array([0.565, 0.12])
 DOOR_STAND_NOMINAL = {"cabinet_door_left": np.array([0.38, -0.25]), "cabinet_door_right": np.array([0.55, -0.25])}
 TOP_STAND_NOMINAL = np.array([0.36, 0.30])
 
@@ -434,7 +434,7 @@ class CabinetTask(AssemblyTask):
                 name: (p + rng.uniform(-r, r, 2), float(rng.uniform(-yaw, yaw)) if yaw else 0.0)
                 for name, p in nominal.items()
             }
-        layout = {"cabinet_body": (np.array([rng.uniform(0.54, 0.62), rng.uniform(0.06, 0.20)]), float(rng.uniform(-np.pi / 4, np.pi / 4)))}
+        layout = {"cabinet_body": (np.array([rng.uniform(0.52, 0.61), rng.uniform(0.06, 0.20)]), float(rng.uniform(-np.pi / 4, np.pi / 4)))}
         while True:
             spots = [self._sample_outside(rng) for _ in range(3)]
             if all(np.linalg.norm(a - b) > 0.17 for i, a in enumerate(spots) for b in spots[i + 1 :]):
