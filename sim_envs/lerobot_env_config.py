@@ -167,7 +167,7 @@ def _check_choice(option: str, value, valid) -> None:
 class FrankaAssemblyEnvConfig(EnvConfig):
     """MuJoCo Franka Panda furniture assembly (FurnitureBench-style), 10 Hz delta-EE control.
 
-    ``episode_length=None`` keeps the task's own limit (one_leg 700 steps, lamp 1100, round_table 1500); a number adds a
+    ``episode_length=None`` keeps the task's own limit (one_leg 700 steps, lamp 1100, round_table and cabinet 1500); a number adds a
     gymnasium ``TimeLimit`` at that many steps. ``image_size`` and ``use_depth`` (front and wrist depth
     cameras, see the module docstring) only matter for the ``pixels`` and ``pixels_state`` types.
     """

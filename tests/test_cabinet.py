@@ -158,10 +158,10 @@ def test_a_door_off_the_entrance_does_not_engage():
 def test_flip_tips_the_body_upright_with_its_doors_held():
     """The expert's flip alone, from the lying body in the corner with both doors home."""
     env, task = _lying_body_in_corner()
-    for door in task.door_names:
+    for door in task.door_names:  # the left door first: it slides to the far end
         _door_at_entrance(env, task, door)
-    for _ in range(15):
-        env.step(IDLE)
+        for _ in range(15):
+            env.step(IDLE)
     assert all(task.door_home(d) for d in task.door_names) and task.body_rot()[2, 2] < 0.1
     expert = make_expert(env, seed=0)
     expert.reset()
@@ -255,14 +255,15 @@ def _expert_where(env, failure_mode, attribute, value):
     "failure_mode,attribute,value,steps,phases_reached",
     [
         ("missed_grasp", "faulty_part", "left", 300, 1),
-        ("misalignment", "faulty_part", "right", 450, 4),
-        ("dropped_grasp", "faulty_part", "top", 700, 8),
+        ("misalignment", "faulty_part", "right", 450, 5),
+        ("dropped_grasp", "faulty_part", "top", 700, 9),
         ("early_stop", "stop_at", "flip_tip", 500, 7),
     ],
 )
 def test_failure_modes_really_fail(failure_mode, attribute, value, steps, phases_reached):
     """A missed door, a door lowered beside the entrance, a dropped top, a demonstrator who stops
-    before tipping the body: none of them gets past the phase the fault hits."""
+    before tipping the body: none of them gets past the phase the fault hits (the part is grasped,
+    never inserted)."""
     env = FrankaAssemblyEnv(task="cabinet", randomness="low", render_mode=None, max_episode_steps=steps)
     info, _ = run_episode(env, _expert_where(env, failure_mode, attribute, value), seed=0)
     assert not info["is_success"] and not info["physics_failure"]

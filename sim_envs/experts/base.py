@@ -436,7 +436,7 @@ class Screw(Skill):
         yaw_now = yaw_of(self.ex.env.tcp_target[1])
         # Step towards the regrasp heading without wrapping: the short way round may be the wrong way.
         yaw = min(yaw_now + MAX_ROTATION, self.regrasp_at) if yaw_now < self.regrasp_at else self.regrasp_at
-        if self.ex.tcp_pos()[2] < self.anchor[2] + 0.8 * self.regrasp_lift:
+        if self.regrasp_lift and self.ex.tcp_pos()[2] < self.anchor[2] + 0.8 * self.regrasp_lift:
             yaw = yaw_now  # rise clear of the part first: turning while touching it would unscrew it
         g = Goal(self.anchor + [0.0, 0.0, self.regrasp_lift], yaw, OPEN)
         done = Goal(g.pos, self.regrasp_at, OPEN)
