@@ -436,7 +436,7 @@ class Screw(Skill):
         yaw_now = yaw_of(self.ex.env.tcp_target[1])
         # Step towards the regrasp heading without wrapping: the short way round may be the wrong way.
         yaw = min(yaw_now + MAX_ROTATION, self.regrasp_at) if yaw_now < self.regrasp_at else self.regrasp_at
-        if self.regrasp_lift and self.ex.tcp_pos()[2] < self.anchor[2] + 0.8 * self.regrasp_lift:
+        if self.regrasp_lift and self.ex.tcp_pos()[2] < self.anchor[2] + 0.9 * self.regrasp_lift:
             yaw = yaw_now  # rise clear of the part first: turning while touching it would unscrew it
         g = Goal(self.anchor + [0.0, 0.0, self.regrasp_lift], yaw, OPEN)
         done = Goal(g.pos, self.regrasp_at, OPEN)
@@ -445,8 +445,13 @@ class Screw(Skill):
         return g
 
     def close(self) -> Goal:
+        if self.ex.t == 1:
+            self.closing_from = 1
+        if self.regrasp_lift and self.ex.tcp_pos()[2] > self.anchor[2] + 0.003 and self.ex.t < 20:
+            self.closing_from = self.ex.t + 1  # lower the open hand back around the part first
+            return Goal(self.anchor, self.regrasp_at, OPEN)
         g = Goal(self.anchor, self.regrasp_at, CLOSE)
-        if self.ex.t >= 5:
+        if self.ex.t >= self.closing_from + 4:
             target, rel = self.ex.env.tcp_target
             self.turn_start = (target, yaw_of(rel))
             self.go("turn")

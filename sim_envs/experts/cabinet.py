@@ -64,9 +64,12 @@ from sim_envs.tasks.cabinet import (
 Z_SAFE = 0.24  # TCP travel height: a carried door (hanging 5 cm below the TCP) clears the lying body
 Z_PUSH_SAFE = 0.17
 DOOR_GRASP_BELOW_TOP = 0.021  # TCP below a door's upper edge: the pads hold its top 3 cm
-TOP_GRASP_ABOVE = 0.003  # TCP above the top plate's upper face: pads 6 mm down its sides
+# TCP this far below the top plate's upper face: the pads cover its sides but for the lowest 1 mm, so
+# they stay 3 mm clear of the body's top face when the plate is screwed home (2 mm above it).
+TOP_GRASP_BELOW = 0.0
 HAND_ABOVE_TCP = 0.048  # the hand's collision box starts this far above the TCP
 SCREW_YAW_START, SCREW_YAW_END = 2.4, -1.2  # wider than 180 deg: the plate is regrasped on its flats
+REGRASP_LIFT = 0.02  # the open fingers rise 1 cm above the plate to turn back over its corners
 # The lying body (14 cm) is taller than the fingers: push it with the hand tilted, fingertips leading
 # (the arm reaches that pose for +x pushes from x = 0.44 m on, for -y pushes everywhere on the table).
 PUSH_TILT = np.deg2rad(25.0)
@@ -268,7 +271,7 @@ class CabinetExpert(Expert):
                          engaged=lambda: thread.engaged, then=after_insert, give_up="top_release", retry="top_lower",
                          max_tries=MAX_TRIES, max_press=0.004),
             Screw(self, "screw", threads=[thread], then="top_release", yaw_start=SCREW_YAW_START,
-                  yaw_end=SCREW_YAW_END, max_turns=MAX_SCREW_TURNS, regrasp_yaw=self._regrasp_yaw, regrasp_lift=0.012,
+                  yaw_end=SCREW_YAW_END, max_turns=MAX_SCREW_TURNS, regrasp_yaw=self._regrasp_yaw, regrasp_lift=REGRASP_LIFT,
                   seated=task.top_assembled),
             Release(self, "top", retreat_z=Z_SAFE),
         )
@@ -354,13 +357,15 @@ class CabinetExpert(Expert):
         return wrap_angle(float(np.arctan2(-x[0], x[1])), np.pi)
 
     def _top_grasp_point(self) -> np.ndarray:
-        p = self.env.data.xpos[self.task.top_body] + [0.0, 0.0, TOP_HALF[2] + TOP_GRASP_ABOVE]
+        p = self.env.data.xpos[self.task.top_body] + [0.0, 0.0, TOP_HALF[2] - TOP_GRASP_BELOW]
         return p + self.grasp_miss["top"] * self._hand_x(self._top_grasp_heading())
 
     def _top_insert_heading(self) -> float:
         """Hand heading that turns the plate parallel to the body (modulo 180 deg), nearest the current
         one: after one full turn of the thread the top ends where it engaged."""
         hand = yaw_of(self.env.tcp_target[1])
+        if not self.task.held("cabinet_top"):  # dropped: nothing to align any more
+            return hand
         plate = float(np.arctan2(self._top_rot()[1, 0], self._top_rot()[0, 0]))
         body = float(np.arctan2(self.task.body_rot()[1, 0], self.task.body_rot()[0, 0]))
         return hand + wrap_angle(body - plate, np.pi)

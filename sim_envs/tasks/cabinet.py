@@ -80,7 +80,7 @@ DOOR_HOME_LEAD = {"cabinet_door_left": BODY_HALF[1] - 0.0005, "cabinet_door_righ
 # ----- top (frame at the plate's centre) ------------------------------------------------------------
 TOP_HALF = np.array([0.032, 0.068, 0.005])
 PEG_RADIUS = 0.0125
-PEG_HALF_LENGTH = 0.0075
+PEG_HALF_LENGTH = 0.008  # seated, the plate rests 2 mm above the body: the fingers holding it clear the body
 TOP_TO_PEG_END = TOP_HALF[2] + 2 * PEG_HALF_LENGTH
 THREAD_PITCH = 0.008
 THREAD_HINGE_ARMATURE = 0.005  # kg m^2
