@@ -424,7 +424,9 @@ class Screw(Skill):
 
     def open(self) -> Goal:
         if self.ex.t == 1:
-            self.anchor = self.ex.entry[0]
+            # Regrasping after a lift, come back to where the hand is, not to its target: that lies below
+            # (the part lags the planned helix), and pressing the part down would squeeze the helix.
+            self.anchor = self.ex.tcp_pos() if self.regrasp_lift else self.ex.entry[0]
         g = self.ex.hold_still(OPEN)
         if self.ex.t >= 4:
             self.go("rotate_back")

@@ -48,6 +48,7 @@ from sim_envs.experts.base import (
     ThreadInsert,
     _resolve,
 )
+from sim_envs.robot import NEUTRAL_QUAT, quat_conj, quat_mul
 from sim_envs.tasks.base import wrap_angle, yaw_of
 from sim_envs.tasks.cabinet import (
     BODY_HALF,
@@ -69,6 +70,7 @@ DOOR_GRASP_BELOW_TOP = 0.021  # TCP below a door's upper edge: the pads hold its
 TOP_GRASP_BELOW = 0.0
 HAND_ABOVE_TCP = 0.048  # the hand's collision box starts this far above the TCP
 SCREW_YAW_START, SCREW_YAW_END = 2.4, -1.2  # wider than 180 deg: the plate is regrasped on its flats
+SCREW_YAW_STEP = 0.25  # Screw's default turning step (rad per control step)
 REGRASP_LIFT = 0.02  # the open fingers rise 1 cm above the plate to turn back over its corners
 # The lying body (14 cm) is taller than the fingers: push it with the hand tilted, fingertips leading
 # (the arm reaches that pose for +x pushes from x = 0.44 m on, for -y pushes everywhere on the table).
@@ -272,7 +274,7 @@ class CabinetExpert(Expert):
                          max_tries=MAX_TRIES, max_press=0.004),
             Screw(self, "screw", threads=[thread], then="top_release", yaw_start=SCREW_YAW_START,
                   yaw_end=SCREW_YAW_END, max_turns=MAX_SCREW_TURNS, regrasp_yaw=self._regrasp_yaw, regrasp_lift=REGRASP_LIFT,
-                  seated=task.top_assembled),
+                  seated=self._top_screwed_home),
             Release(self, "top", retreat_z=Z_SAFE),
         )
         self.go("left_above" if skip == "push" else "py_above")
@@ -374,6 +376,19 @@ class CabinetExpert(Expert):
         """The largest heading within the screwing range at which the fingers fit the plate's flats."""
         flats = self._top_grasp_heading()
         return SCREW_YAW_START - (SCREW_YAW_START - flats) % np.pi
+
+    def _top_screwed_home(self) -> bool:
+        """Screwed until lined up with the body (the env counts it assembled 20 degrees earlier) once the
+        hand has caught up with its target (the servo lags it by up to a turning step). Not by the
+        thread's descent: pressed by the hand, the helix yields by up to a millimetre (45 degrees)."""
+        task = self.task
+        hand = yaw_of(quat_mul(self.env.arm.ee_pose()[1], quat_conj(NEUTRAL_QUAT)))
+        lag = wrap_angle(yaw_of(self.env.tcp_target[1]) - hand)  # negative while turning clockwise
+        rel = task.body_rot().T @ self._top_rot()
+        heading = wrap_angle(float(np.arctan2(rel[1, 0], rel[0, 0])), np.pi)
+        # Screwing turns the top clockwise, its heading falling towards 0. The hand goes on to its target
+        # and to this step's (one more turning step) while the fingers open.
+        return bool(task.top_assembled() and heading + lag - SCREW_YAW_STEP < 0.05)
 
     def _hole_world(self) -> np.ndarray:
         return self.body_pos() + self.task.body_rot() @ np.array([0.0, 0.0, BODY_HALF[2]])

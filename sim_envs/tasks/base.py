@@ -194,10 +194,6 @@ class ScrewThread:
     # too coarse for a stiffer solref (MuJoCo keeps time constants >= 2 timesteps); at 6.25 ms this keeps
     # a round_table base pulled up with 5 N within 1.6 mm of its seat (0.99 .. 0.999 let it rise 1.9 mm).
     solimp: tuple[float, ...] = (0.995, 0.9995, 0.001, 0.5, 2.0)
-    # MuJoCo softens the helix in proportion to the summed inverse inertias of its two joints (computed at
-    # compile time, ignoring the pitch): the hinge's small armature dominates, so a hand pressing a part
-    # down can squeeze the helix by millimetres. More hinge armature (inertia, no weight) stiffens it.
-    hinge_armature: float = 0.0005
 
     @property
     def follower(self) -> str:
@@ -210,7 +206,7 @@ class ScrewThread:
         <body name="{self.follower}" pos="{x} {y} {z - self.floor_depth}">
           <inertial pos="0 0 0" mass="0.005" diaginertia="1e-6 1e-6 1e-6"/>
           <joint name="{self.name}_slide" type="slide" axis="0 0 1" range="{-self.travel} 0" armature="0.01" damping="0.2"/>
-          <joint name="{self.name}_hinge" type="hinge" axis="0 0 1" armature="{self.hinge_armature}" damping="0.002" frictionloss="{self.friction}"/>
+          <joint name="{self.name}_hinge" type="hinge" axis="0 0 1" armature="0.0005" damping="0.002" frictionloss="{self.friction}"/>
           <geom name="{self.name}_floor" type="box" pos="0 0 -0.001" size="{w} {w} 0.001" rgba="0.6 0.6 0.65 1" contype="1" conaffinity="3"/>
         </body>"""
 

@@ -30,7 +30,7 @@ horizontal. The eleven phases, each latched in order by the env:
 8. flip_body:          the body stands upright (top face up; it has been tipped by 90 degrees);
 9. grasp_top:          the top is lifted off its stand (plate > 15 mm above it) between both pads;
 10. insert_top:        the top's thread engaged in the body's hole;
-11. screw_top:         the top is screwed fully in (its seated pose, within 2 mm in depth).
+11. screw_top:         the top is screwed in by a full turn: seated and lined up with the body (below).
 
 Assembled pose (POSITION_TOLERANCE / ORIENTATION_COSINE of tasks.base): body upright in the fixture
 corner (within 1 cm, front facing the open side of the fixture, heading cosine >= 0.94); each door
@@ -83,7 +83,10 @@ PEG_RADIUS = 0.0125
 PEG_HALF_LENGTH = 0.008  # seated, the plate rests 2 mm above the body: the fingers holding it clear the body
 TOP_TO_PEG_END = TOP_HALF[2] + 2 * PEG_HALF_LENGTH
 THREAD_PITCH = 0.008
-THREAD_HINGE_ARMATURE = 0.005  # kg m^2
+# The top is home after one full turn (it then lines up with the body again); the thread runs on for
+# another 1.5 mm so its end stop never fights the turn (the hand's press squeezes the helix a little).
+THREAD_TRAVEL = THREAD_PITCH + 0.0015
+TOP_SEATED_DEPTH = 0.006 + THREAD_PITCH  # floor depth + one turn
 
 # ----- stands (fixtures the doors and the top are presented in) --------------------------------------
 STAND_BASE = 0.003  # floor thickness under a door's slot
@@ -280,11 +283,9 @@ class CabinetTask(AssemblyTask):
             pos=(0.0, 0.0, BODY_HALF[2]),
             part_half_length=TOP_TO_PEG_END,
             hole_half_width=HOLE_HALF,
-            # One full turn: the rectangular top ends at the heading it engaged at (modulo 180 deg).
-            travel=THREAD_PITCH,
+            floor_depth=TOP_SEATED_DEPTH - THREAD_PITCH,
+            travel=THREAD_TRAVEL,
             pitch=THREAD_PITCH,
-            # With the default, the hand pressing the top down while regrasping squeezed the helix by 4 mm.
-            hinge_armature=THREAD_HINGE_ARMATURE,
         )
 
     # ----- model ------------------------------------------------------------------------------------
@@ -539,19 +540,21 @@ class CabinetTask(AssemblyTask):
         d = self.data
         return d.xpos[self.top_body] - TOP_TO_PEG_END * d.xmat[self.top_body].reshape(3, 3)[:, 2]
 
+    def top_heading_error(self) -> float:
+        """The top's heading relative to the body's, modulo 180 degrees (rad, 0 .. pi/2)."""
+        rel = self.body_rot().T @ self.data.xmat[self.top_body].reshape(3, 3)
+        return abs(wrap_angle(float(np.arctan2(rel[1, 0], rel[0, 0])), np.pi))
+
     def top_assembled(self) -> bool:
-        d = self.data
         local = self.to_body_frame(self.top_peg_end())
-        seated_z = BODY_HALF[2] - self.thread.floor_depth - self.thread.travel
-        top_rot = d.xmat[self.top_body].reshape(3, 3)
-        rel = self.body_rot().T @ top_rot
-        heading = wrap_angle(np.arctan2(rel[1, 0], rel[0, 0]), np.pi)
+        seated_z = BODY_HALF[2] - TOP_SEATED_DEPTH
+        up = self.data.xmat[self.top_body].reshape(3, 3)[:, 2] @ self.body_rot()[:, 2]
         return bool(
             self.thread.engaged
             and np.hypot(local[0], local[1]) < 0.005
             and abs(local[2] - seated_z) < 0.002
-            and rel[2, 2] >= ORIENTATION_COSINE
-            and np.cos(heading) >= ORIENTATION_COSINE
+            and up >= ORIENTATION_COSINE
+            and np.cos(self.top_heading_error()) >= ORIENTATION_COSINE
         )
 
     def assembled_parts(self) -> dict[str, bool]:
