@@ -7,6 +7,8 @@ tested on their own, from set-up states, so a failure points at the mechanism ra
 
 from __future__ import annotations
 
+import itertools
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -202,7 +204,7 @@ def test_phases_are_detected_in_order_while_the_expert_runs(solved_low):
     _, _, info, trace = solved_low
     assert info["phases_completed"] == 11
     phases = [p for _, _, p in trace]
-    assert all(b - a in (0, 1) for a, b in zip(phases, phases[1:]))  # one phase at a time, never back
+    assert all(b - a in (0, 1) for a, b in itertools.pairwise(phases))  # one phase at a time, never back
     for phase, states in enumerate(PHASE_STATES):
         step, state, _ = next(t for t in trace if t[2] > phase)
         assert state in states, f"phase {phase} completed at step {step} in expert state {state!r}"
@@ -219,7 +221,6 @@ def test_assembly_holds_after_release(solved_low):
     env, _, info, _ = solved_low
     task = env.assembly
     assert info["is_success"]
-    target, _ = env.tcp_target
     for k in range(20):  # open and retreat upwards
         lift = np.array([0.0, 0.0, 1.0 if k >= 4 else 0.0, 1.0, 0.0, 0.0, 0.0, -1.0])
         _, _, _, _, info = env.step(lift)

@@ -59,7 +59,6 @@ from sim_envs.tasks.cabinet import (
     OUTLINE_CENTRE,
     OUTLINE_HALF,
     TOP_HALF,
-    TRACK_X,
 )
 
 Z_SAFE = 0.24  # TCP travel height: a carried door (hanging 5 cm below the TCP) clears the lying body

@@ -9,8 +9,8 @@ Parts are simple primitives at (approximately) FurnitureBench's cabinet sizes, i
     first and slides to the far end, the right door follows into the right half;
   - cabinet_top: a 6.4 x 13.6 x 1 cm plate with a threaded peg underneath.
 The doors and the top are presented in stands (fixtures on the table, each placed by the randomisation);
-the body starts lying on its right side (rails vertical, entrance up, top face towards the fixture's back
-wall). The U-shaped fixture is one_leg's.
+the body starts lying on its left side (rails vertical, their entrance up, top face towards the fixture's
+back wall). The U-shaped fixture is one_leg's.
 
 Rails (`Rail`) work the way `ScrewThread` does: a follower inside the body slides along the rail; a
 door whose leading edge sits at the entrance, aligned with the track, engages (a weld to the follower),
@@ -86,7 +86,8 @@ THREAD_PITCH = 0.008
 # The top is home after one full turn (it then lines up with the body again); the thread runs on for
 # another 1.5 mm so its end stop never fights the turn (the hand's press squeezes the helix a little).
 THREAD_TRAVEL = THREAD_PITCH + 0.0015
-TOP_SEATED_DEPTH = 0.006 + THREAD_PITCH  # floor depth + one turn
+THREAD_FLOOR_DEPTH = 0.006  # the peg's end meets the thread's floor this far below the body's top face
+TOP_SEATED_DEPTH = THREAD_FLOOR_DEPTH + THREAD_PITCH
 
 # ----- stands (fixtures the doors and the top are presented in) --------------------------------------
 STAND_BASE = 0.003  # floor thickness under a door's slot
@@ -139,7 +140,7 @@ def _box(name: str, c, s, extra: str = "") -> str:
 class Rail:
     """A straight rail: once engaged, the part can only slide along it, and it latches at home.
 
-    A follower body (child of `host`) on a slide joint along the host's `axis` carries the part. When
+    A follower body (child of `host`) on a slide joint along the host's y axis carries the part. When
     the part's leading edge is at the `entrance` (a point of the host frame) -- within `max_offset`
     across the rail and `entry_window` along it -- with the part's axes within `max_tilt` of the host's
     (or turned 180 degrees about the rail axis: the panels are symmetric), the rail engages: the follower
@@ -283,7 +284,7 @@ class CabinetTask(AssemblyTask):
             pos=(0.0, 0.0, BODY_HALF[2]),
             part_half_length=TOP_TO_PEG_END,
             hole_half_width=HOLE_HALF,
-            floor_depth=TOP_SEATED_DEPTH - THREAD_PITCH,
+            floor_depth=THREAD_FLOOR_DEPTH,
             travel=THREAD_TRAVEL,
             pitch=THREAD_PITCH,
         )
@@ -458,7 +459,6 @@ class CabinetTask(AssemblyTask):
 
     def reset(self, rng, randomness) -> None:
         layout = self.sample_layout(rng, randomness)
-        d = self.data
         xy, yaw = layout["cabinet_body"]
         self._place(self.part_names.index("cabinet_body"), [xy[0], xy[1], BODY_HALF[1] + 1e-4], _yaw_mat(yaw) @ LYING)
         for door in self.door_names:
