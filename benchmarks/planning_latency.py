@@ -48,6 +48,7 @@ from typing import NamedTuple
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
+import lerobot_hdflow
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
 from lerobot_hdflow.latent_dataset import LatentDataset
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
@@ -119,7 +120,8 @@ class CallRecorder:
             nets["energy"] = policy.energy_model
         self.handles = [net.register_forward_pre_hook(self._recorder(name, net), with_kwargs=True)
                         for name, net in nets.items()]
-        self.backbones = [net.backbone for net in nets.values()]
+        # (Library versions before the precomputed conditioning have no `condition`: A/B runs against them.)
+        self.backbones = [net.backbone for net in nets.values() if hasattr(net.backbone, "condition")]
         for backbone in self.backbones:
             backbone.condition = self._recording(backbone.condition)
 
@@ -212,10 +214,7 @@ def time_planning(policies: dict[str, HDFlowPolicy], repeats: dict[str, int], wa
                 plan_times[name].append(watch.times)
                 if i == 0:
                     recorders[name].remove()
-    for i in range(max(repeats.values())):
-        for name in policies:
-            if i < repeats[name]:
-                network[name].append(recorders[name].replay())
+                network[name].append(recorders[name].replay())  # right after the step: under the same load
     results = {}
     for name, policy in policies.items():
         horizon = policy.config.subgoal_interval
@@ -454,11 +453,16 @@ def main() -> None:
 
 
 def code_version() -> str:
-    def git(*cmd: str) -> str:
-        return subprocess.run(["git", *cmd], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
+    """Commit of the lerobot_hdflow checkout that was imported (the one PYTHONPATH picked)."""
+    package = Path(lerobot_hdflow.__file__).resolve().parent
 
-    dirty = " (with uncommitted changes)" if git("status", "--porcelain", "--", "lerobot_hdflow", "benchmarks") else ""
-    return f"commit {git('rev-parse', '--short', 'HEAD') or 'unknown'}{dirty}"
+    def git(*cmd: str) -> str:
+        result = subprocess.run(["git", *cmd], capture_output=True, text=True, cwd=package, check=False)
+        return result.stdout.strip()
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = " (with uncommitted changes)" if git("status", "--porcelain", "--", ".") else ""
+    return f"lerobot_hdflow from {package}, commit {commit}{dirty}"
 
 
 if __name__ == "__main__":
