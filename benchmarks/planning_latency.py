@@ -414,7 +414,7 @@ def main() -> None:
     started = datetime.datetime.now(datetime.UTC)
     header = ["# Planning latency (HDFlow vs ablations)", "",
               f"- Command: `OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '')} "
-              f"{' '.join([Path(sys.executable).name, *sys.argv])}`",
+              f"{f'nice -n {os.nice(0)} ' if os.nice(0) else ''}{' '.join([Path(sys.executable).name, *sys.argv])}`",
               f"- Machine: {machine()}", f"- Date: {started:%Y-%m-%d %H:%M} UTC", "- Device: CPU, batch 1",
               f"- Code: {code_version()}",
               "- Step counts (all variants): high level 100 DDPM steps (hf: rectified flow, dopri5 from 20 steps); "
@@ -424,7 +424,11 @@ def main() -> None:
               "estimate reuses the step's own noise prediction (default projection_denoiser=reverse_step); "
               "hdflow-literal is hdflow with the literal extra denoiser call (guided_sample).",
               "- Untrained networks with re-initialised output heads (see the script's docstring); "
-              "observations are state vectors.", ""]
+              "observations are state vectors.",
+              "- Wall-clock vs CPU time: the benchmark runs single-threaded (at nice 5 as the team runs it), so on an "
+              "idle machine both coincide; on a shared, loaded machine the wall-clock columns are mostly time spent "
+              "waiting for a core and change with the other jobs from one step to the next. Judge ratios and the "
+              "step / network overhead on the CPU-time columns then.", ""]
     args.output.parent.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, dict]] = {}
     for size in args.sizes:
