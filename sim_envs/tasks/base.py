@@ -109,6 +109,9 @@ class AssemblyTask(ABC):
         self.part_dof = np.array([model.jnt_dofadr[model.body_jntadr[b]] for b in self.part_bodies])
         self._lin_vel_dofs = (self.part_dof[:, None] + np.arange(3)).reshape(-1)
         self._geom_masks: dict[frozenset[int], np.ndarray] = {}
+        self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
+        self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
+        self.finger_qpos = model.jnt_qposadr[model.joint("panda_finger_joint1").id]
 
     @abstractmethod
     def reset(self, rng: np.random.Generator, randomness: str) -> None:
@@ -159,6 +162,20 @@ class AssemblyTask(ABC):
         a, b = self._geom_mask(geoms_a), self._geom_mask(geoms_b)
         g1, g2 = d.contact.geom1, d.contact.geom2
         return bool((a[g1] & b[g2]).any() or (a[g2] & b[g1]).any())
+
+    def pads_hold(self, geoms: set[int], lowest_z: float) -> bool:
+        """A part is held: lifted (its lowest point `lowest_z` more than 15 mm above the table) and
+        touched by both finger pads on `geoms`."""
+        return bool(
+            lowest_z > 0.015
+            and self.contacting({self.pad_geoms[0]}, geoms)
+            and self.contacting({self.pad_geoms[1]}, geoms)
+        )
+
+    def hand_clear(self, geoms: set[int], min_width: float) -> bool:
+        """The robot touches none of `geoms` and the gripper is open wider than `min_width`."""
+        width = 2 * float(self.data.qpos[self.finger_qpos])
+        return not self.contacting(self.robot_geoms, geoms) and width > min_width
 
     def body_geoms(self, body: int) -> set[int]:
         m = self.model

@@ -198,9 +198,6 @@ class LampTask(AssemblyTask):
         self.bulb_geoms = self.body_geoms(self.bulb_body)
         self.hood_geoms = self.body_geoms(self.hood_body)
         self.knob_geoms = {model.geom("hood_knob").id}
-        self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
-        self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
-        self.finger_qpos = model.jnt_qposadr[model.joint("panda_finger_joint1").id]
 
     # ----- initial layout -------------------------------------------------------------------------
     def sample_layout(self, rng: np.random.Generator, randomness: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -286,25 +283,16 @@ class LampTask(AssemblyTask):
     def assembled_parts(self) -> dict[str, bool]:
         return {"lamp_base": self.base_assembled(), "lamp_bulb": self.bulb_assembled(), "lamp_hood": self.hood_assembled()}
 
-    def _held(self, geoms: set[int], bottom_z: float) -> bool:
-        return bool(
-            bottom_z > 0.015
-            and self.contacting({self.pad_geoms[0]}, geoms)
-            and self.contacting({self.pad_geoms[1]}, geoms)
-        )
-
     def bulb_grasped(self) -> bool:
-        return self._held(self.bulb_geoms, float(self.bulb_bottom()[2]))
+        return self.pads_hold(self.bulb_geoms, float(self.bulb_bottom()[2]))
 
     def hood_grasped(self) -> bool:
         d = self.data
         rim_z = d.xpos[self.hood_body][2] - SHADE_HALF_HEIGHT * abs(body_axis(d, self.hood_body)[2])
-        return self._held(self.knob_geoms, float(rim_z))
+        return self.pads_hold(self.knob_geoms, float(rim_z))
 
     def released(self) -> bool:
-        width = 2 * float(self.data.qpos[self.finger_qpos])
-        untouched = not self.contacting(self.robot_geoms, self.bulb_geoms | self.hood_geoms)
-        return untouched and width > 2 * KNOB_RADIUS + 0.005
+        return self.hand_clear(self.bulb_geoms | self.hood_geoms, 2 * KNOB_RADIUS + 0.005)
 
     def phase_done(self, phase: int) -> bool:
         checks = (

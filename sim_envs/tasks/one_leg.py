@@ -133,8 +133,6 @@ class OneLegTask(AssemblyTask):
         self.top_body, self.leg_body = self.part_bodies
         self._follower_bodies = np.array([t.follower_body for t in self.threads])
         self.leg_geoms = self.body_geoms(self.leg_body)
-        self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
-        self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
 
     # ----- initial layout -------------------------------------------------------------------------
     def sample_layout(self, rng: np.random.Generator, randomness: str) -> tuple[np.ndarray, float, np.ndarray]:
@@ -216,11 +214,7 @@ class OneLegTask(AssemblyTask):
     def leg_grasped(self) -> bool:
         d = self.data
         bottom_z = d.xpos[self.leg_body][2] - LEG_HALF_LENGTH * abs(body_axis(d, self.leg_body)[2])
-        return bool(
-            bottom_z > 0.015
-            and self.contacting({self.pad_geoms[0]}, self.leg_geoms)
-            and self.contacting({self.pad_geoms[1]}, self.leg_geoms)
-        )
+        return self.pads_hold(self.leg_geoms, float(bottom_z))
 
     def phase_done(self, phase: int) -> bool:
         if phase == 0:
@@ -232,8 +226,5 @@ class OneLegTask(AssemblyTask):
         if phase == 3:
             return self.leg_assembled()
         if phase == 4:
-            parts = self.assembled_parts()
-            released = not self.contacting(self.robot_geoms, self.leg_geoms)
-            width = float(self.data.qpos[self.model.jnt_qposadr[self.model.joint("panda_finger_joint1").id]]) * 2
-            return all(parts.values()) and released and width > 2 * LEG_RADIUS + 0.005
+            return all(self.assembled_parts().values()) and self.hand_clear(self.leg_geoms, 2 * LEG_RADIUS + 0.005)
         raise IndexError(f"one_leg has {len(self.phase_names)} phases, got phase index {phase}")
