@@ -16,8 +16,8 @@ checkout in the same invocation, alternating between the two in fresh processes 
 that both see the same machine load; the table reports each one's best round and the ratio.
 
 Usage: MUJOCO_GL=egl python benchmarks/env_speed.py [--tasks one_leg lamp] [--steps 1000] [--pixel-steps 200]
-       [--depth] [--compare main] [--rounds 2]
-Writes benchmarks/results/env_speed.md and env_speed.json.
+       [--depth] [--compare main] [--rounds 2] [--out env_speed]
+Writes benchmarks/results/<out>.md and <out>.json.
 """
 
 import argparse
@@ -125,6 +125,7 @@ def main():
     p.add_argument("--core", type=int, default=0, help="CPU core to pin to")
     p.add_argument("--compare", metavar="REV", help="also measure git revision REV, alternating with this checkout")
     p.add_argument("--rounds", type=int, default=2, help="with --compare: measurements per setting and code")
+    p.add_argument("--out", default="env_speed", help="results file stem in benchmarks/results/")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
 
@@ -180,8 +181,8 @@ def main():
              "when it is above ~1). Randomness `low`, scripted expert actions, episodes seeded 0, 1, ...; only "
              "`env.step` timed. 10 control steps = 1 s of simulated time.\n")
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    (RESULTS_DIR / "env_speed.md").write_text(text)
-    (RESULTS_DIR / "env_speed.json").write_text(json.dumps(
+    (RESULTS_DIR / f"{args.out}.md").write_text(text)
+    (RESULTS_DIR / f"{args.out}.json").write_text(json.dumps(
         {"command": command, "date": date, "machine": info, "load_average_end": load_end, "results": rows}, indent=2))
     print(text)
 
