@@ -1,16 +1,17 @@
 """Scripted expert for cabinet: doors into the rails, flip the body upright, screw the top on.
 
-Skills (see experts.base, plus two of this task's own): push the lying body +x against the back wall
-and -y against the right wall (through its centre, its footprint re-measured every step); for each
+Skills (see experts.base, plus two of this task's own): push the lying body -y against the right wall,
+then +x against the back wall (through its centre, its footprint re-measured every step, the hand
+tilted so the fingertips lead: the body is taller than the fingers); for each
 door, the left one first: grasp it top-down across its thickness out of its stand, carry its leading
 edge over the rail entrance with the hand turned to the track, lower and press it until the rail
 engages, slide it down the rail while holding it, let go (it slides home under its own weight) and, if
 it has not latched, press its trailing edge down with closed fingers (`SlideHome`). Then tip the body
 over its front lower edge by pushing its upper edge from behind, the hand reaching over the back wall
-(`Tip`), push the upright body back into the corner, grasp the top across its width, carry its peg over
-the hole at the heading that leaves it aligned with the body after one full turn, press until the
-thread engages, screw it in with regrasps (lifting the open hand over the plate's corners while
-turning back), release and retreat. Without a failure mode the expert re-checks its work and retries
+(`Tip`), push the upright body back into the corner (with the side of the hand), grasp the top across
+its width, carry its peg over the hole at the heading that leaves it aligned with the body after one
+full turn, press until the thread engages, screw it in with regrasps on its flats (lifting the open
+hand over the plate's corners while turning back) until it lines up with the body, release and retreat. Without a failure mode the expert re-checks its work and retries
 a push, grasp, insertion or flip that did not succeed; with a failure mode it carries on blindly
 after the fault, like a demonstrator who did not notice:
 
