@@ -27,6 +27,7 @@ from sim_envs.tasks.cabinet import (
     DOOR_STAND_NOMINAL,
     ENTRANCE,
     LYING,
+    TOP_HALF,
     TOP_STAND_NOMINAL,
     TOP_TO_PEG_END,
     UPRIGHT,
@@ -224,7 +225,8 @@ def test_assembly_holds_after_release(solved_low):
     for k in range(20):  # open and retreat upwards
         lift = np.array([0.0, 0.0, 1.0 if k >= 4 else 0.0, 1.0, 0.0, 0.0, 0.0, -1.0])
         _, _, _, _, info = env.step(lift)
-    assert all(info["assembled_parts"].values()) and task.released("cabinet_top")
+    assert all(info["assembled_parts"].values())
+    assert task.hand_clear(task.part_geoms["cabinet_top"], min_width=2 * TOP_HALF[0] + 0.005)
     env.data.xfrc_applied[task.top_body, 2] = 0.5  # its own weight, upwards, for a second
     for _ in range(10):
         _, _, _, _, info = env.step(IDLE)

@@ -417,8 +417,6 @@ class CabinetTask(AssemblyTask):
         self.stand_mocap = {
             name: int(model.body_mocapid[model.body(f"{name}_stand").id]) for name in (*self.door_names, "cabinet_top")
         }
-        self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
-        self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
 
     # ----- initial layout -------------------------------------------------------------------------
     def sample_layout(self, rng: np.random.Generator, randomness: str) -> dict[str, tuple[np.ndarray, float]]:
@@ -566,19 +564,11 @@ class CabinetTask(AssemblyTask):
 
     def held(self, part: str) -> bool:
         """Between both finger pads and lifted more than 15 mm above its stand."""
-        geoms = self.part_geoms[part]
         if part == "cabinet_top":
             bottom = self._lowest_z(self.top_body, TOP_HALF)
         else:
             bottom = self._lowest_z(self.door_bodies[part], DOOR_HALF)
-        return bool(
-            bottom > self.stand_top_z(part) + 0.015
-            and self.contacting({self.pad_geoms[0]}, geoms)
-            and self.contacting({self.pad_geoms[1]}, geoms)
-        )
-
-    def released(self, part: str) -> bool:
-        return not self.contacting(self.robot_geoms, self.part_geoms[part])
+        return self.pads_hold(self.part_geoms[part], bottom - self.stand_top_z(part))
 
     def phase_done(self, phase: int) -> bool:
         left, right = self.door_names
