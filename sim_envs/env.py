@@ -29,6 +29,7 @@ VALID_OBS_TYPES = ("state", "pixels", "pixels_state")
 
 POSITION_SCALE = 0.02  # m of TCP motion per step for an action component of 1
 MAX_ROTATION = 0.4  # rad: the largest rotation one step's delta quaternion may request
+AGENT_POS_DIM = 21  # see the class docstring
 MAX_TARGET_LEAD = 0.05  # m: the position target never runs further than this ahead of the TCP
 WORKSPACE_LOW = np.array([0.2, -0.45, 0.012])
 WORKSPACE_HIGH = np.array([0.8, 0.45, 0.5])
@@ -58,9 +59,11 @@ class FrankaAssemblyEnv(gym.Env):
     The Cartesian target is turned into joint targets by damped-least-squares IK and the joint servo
     setpoints are interpolated over the 16 physics substeps (6.25 ms each) of a control step.
 
-    Observation (obs_type): "state" -> {"agent_pos": (14,) TCP position (3), TCP orientation (4, w x y z,
+    Observation (obs_type): "state" -> {"agent_pos": (21,) TCP position (3), TCP orientation (4, w x y z,
     relative to the neutral fingers-down pose, so (1, 0, 0, 0) at home; w >= 0), TCP linear velocity (3),
-    angular velocity (3), gripper width (1); "environment_state": (7 * n_parts,) part positions and
+    angular velocity (3), gripper width (1), commanded TCP position (3) and orientation (4, same frame):
+    the controller's target, which the actions move (a real Franka reports it too, as its desired pose);
+    without it the pose the arm is pushing towards in contact is hidden; "environment_state": (7 * n_parts,) part positions and
     quaternions (w >= 0) in task.part_names order}; "pixels" -> {"pixels": {"front", "wrist"}: uint8
     (S, S, 3) [+ "front_depth", "wrist_depth": float32 (S, S, 1) metres, clipped to 2 m, when use_depth]};
     "pixels_state" -> both.
@@ -121,7 +124,7 @@ class FrankaAssemblyEnv(gym.Env):
         out: dict[str, spaces.Space] = {}
         if self.obs_type in ("state", "pixels_state"):
             n = len(self.assembly.part_names)
-            out["agent_pos"] = spaces.Box(-np.inf, np.inf, (14,), np.float32)
+            out["agent_pos"] = spaces.Box(-np.inf, np.inf, (AGENT_POS_DIM,), np.float32)
             out["environment_state"] = spaces.Box(-np.inf, np.inf, (7 * n,), np.float32)
         if self.obs_type in ("pixels", "pixels_state"):
             s = self.image_size
@@ -256,9 +259,11 @@ class FrankaAssemblyEnv(gym.Env):
             pos, quat = self.arm.ee_pose()
             rel = quat_mul(quat, _NEUTRAL_CONJ)
             lin, ang = self.arm.ee_velocity()
-            agent = np.empty(14)
+            agent = np.empty(AGENT_POS_DIM)
             agent[:3], agent[3:7], agent[7:10], agent[10:13] = pos, rel if rel[0] >= 0 else -rel, lin, ang
             agent[13] = self.arm.gripper_width()
+            target = self._target_rel_quat
+            agent[14:17], agent[17:21] = self._target_pos, target if target[0] >= 0 else -target
             env_state = self.assembly.part_poses().reshape(-1)
             obs["agent_pos"] = _finite_float32(agent)
             obs["environment_state"] = _finite_float32(env_state)

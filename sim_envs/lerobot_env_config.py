@@ -39,6 +39,8 @@ STATE_NAMES = [
     *(f"ee_lin_vel_{a}" for a in "xyz"),
     *(f"ee_ang_vel_{a}" for a in "xyz"),
     "gripper_width",
+    *(f"target_ee_pos_{a}" for a in "xyz"),
+    *(f"target_ee_quat_{a}" for a in "wxyz"),
 ]
 ACTION_NAMES = [
     *(f"delta_ee_pos_{a}" for a in "xyz"),

@@ -81,7 +81,7 @@ def test_cabinet_registered_with_its_contract():
     assert base._max_episode_steps == 1500
     assert info["num_phases"] == 11 and info["phases_completed"] == 0
     assert set(info["assembled_parts"]) == set(CabinetTask.part_names)
-    assert obs["environment_state"].shape == (28,) and obs["agent_pos"].shape == (14,)
+    assert obs["environment_state"].shape == (28,) and obs["agent_pos"].shape == (21,)
     env.close()
 
 

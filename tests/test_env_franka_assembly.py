@@ -44,13 +44,13 @@ def test_attributes_lerobot_relies_on(env):
     assert env._max_episode_steps == 700
     assert FrankaAssemblyEnv(max_episode_steps=50)._max_episode_steps == 50
     assert env.action_space.shape == (8,) and env.action_space.dtype == np.float32
-    assert env.observation_space["agent_pos"].shape == (14,)
+    assert env.observation_space["agent_pos"].shape == (21,)
     assert env.observation_space["environment_state"].shape == (14,)
 
 
 def test_reset_observation_and_info(env):
     obs, info = env.reset(seed=0)
-    assert obs["agent_pos"].dtype == np.float32 and obs["agent_pos"].shape == (14,)
+    assert obs["agent_pos"].dtype == np.float32 and obs["agent_pos"].shape == (21,)
     np.testing.assert_allclose(obs["agent_pos"][3:7], [1, 0, 0, 0], atol=1e-3)  # neutral orientation
     assert obs["agent_pos"][13] == pytest.approx(0.08, abs=2e-3)  # gripper starts open
     assert info == {
@@ -107,6 +107,21 @@ def test_actions_move_the_tcp_as_documented(env):
     for _ in range(3):
         obs, *_ = env.step(IDENTITY)
     np.testing.assert_allclose(obs["agent_pos"][3:7], [np.cos(0.3), 0, 0, np.sin(0.3)], atol=1e-2)
+
+
+def test_observation_reports_the_commanded_pose(env):
+    """agent_pos[14:21] is the controller's target: exactly the accumulated actions, while the TCP lags."""
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs["agent_pos"][14:21], obs["agent_pos"][[0, 1, 2, 3, 4, 5, 6]], atol=1e-5)
+    start = obs["agent_pos"][14:17].copy()
+    action = IDENTITY.copy()
+    action[1] = 0.5  # +1 cm per step along y
+    obs, *_ = env.step(action)
+    np.testing.assert_allclose(obs["agent_pos"][14:17] - start, [0, 0.01, 0], atol=1e-6)
+    assert obs["agent_pos"][1] - start[1] < 0.01 - 1e-3  # the TCP itself has not caught up yet
+    pos, quat = env.tcp_target
+    np.testing.assert_allclose(obs["agent_pos"][14:17], pos, atol=1e-6)
+    np.testing.assert_allclose(obs["agent_pos"][17:21], quat * np.sign(quat[0]), atol=1e-6)
 
 
 def test_gripper_sign(env):

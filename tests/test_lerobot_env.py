@@ -39,7 +39,7 @@ def test_gym_make_and_check_env(task, gym_id):
         assert isinstance(env.unwrapped.task_description, str) and env.unwrapped.task_description
         check_env(env.unwrapped, skip_render_check=True)
         obs, info = env.reset(seed=0)
-        assert obs["agent_pos"].shape == (14,)
+        assert obs["agent_pos"].shape == (21,)
         assert env.observation_space.contains(obs)
         obs, reward, terminated, truncated, info = env.step(HOLD_ACTION)
         for key in ("is_success", "phases_completed", "num_phases", "physics_failure"):
@@ -64,7 +64,7 @@ def test_config_features_state():
     assert cfg.fps == 10
     assert cfg.gym_id == "sim_envs/OneLeg-v0"
     assert cfg.features["action"].shape == (8,)
-    assert cfg.features["agent_pos"].shape == (14,)
+    assert cfg.features["agent_pos"].shape == (21,)
     env_state_dim = cfg.features["environment_state"].shape[0]
     assert env_state_dim > 0 and env_state_dim % 7 == 0  # pos + quat per part
     assert cfg.features_map == {
@@ -180,9 +180,9 @@ def _tiny_act_checkpoint(path):
     from lerobot.policies.factory import make_pre_post_processors
 
     env_cfg = FrankaAssemblyEnvConfig(task="one_leg", obs_type="state")
-    shapes = {"observation.state": 14, "observation.environment_state": env_cfg.features["environment_state"].shape[0]}
+    shapes = {"observation.state": 21, "observation.environment_state": env_cfg.features["environment_state"].shape[0]}
     cfg = ACTConfig(
-        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (14,)),
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (21,)),
                         "observation.environment_state": PolicyFeature(
                             FeatureType.ENV, (shapes["observation.environment_state"],))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (8,))},

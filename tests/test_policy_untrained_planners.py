@@ -53,7 +53,7 @@ LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false",
        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 # franka one_leg `state` observations: agent_pos 14, environment_state 2 parts x 7.
-FRANKA_STATE_DIM, FRANKA_ENV_DIM = 14, 14
+FRANKA_STATE_DIM, FRANKA_ENV_DIM = 21, 14
 
 
 def write_franka_state_dataset(root: Path, episodes: int = 4, length: int = 12) -> str:

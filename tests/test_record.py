@@ -47,7 +47,7 @@ def test_dataset_has_both_labels_from_env(state_dataset):
     for key in ("observation.state", "observation.environment_state", "action", "next.reward", "next.done",
                 "next.success", EPISODE_SUCCESS):
         assert key in ds.features
-    assert ds.features["observation.state"]["shape"] == (14,)
+    assert ds.features["observation.state"]["shape"] == (21,)
     assert ds.features["action"]["shape"] == (8,)
     assert ds.features[EPISODE_SUCCESS] == {"dtype": "bool", "shape": (1,), "names": None}
 
@@ -178,7 +178,7 @@ def test_pixels_recording_writes_videos(tmp_path):
     item = ds[5]
     assert item["observation.images.front"].shape == (3, 32, 32)
     assert item["observation.images.wrist"].shape == (3, 32, 32)
-    assert item["observation.state"].shape == (14,)
+    assert item["observation.state"].shape == (21,)
     assert not item[EPISODE_SUCCESS]
 
 

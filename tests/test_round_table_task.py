@@ -37,7 +37,7 @@ def test_round_table_registered_with_its_contract():
     assert raw._max_episode_steps == 1500
     assert info["num_phases"] == 8 and info["phases_completed"] == 0 and not info["is_success"]
     assert set(info["assembled_parts"]) == {"round_table_top", "round_table_leg", "round_table_base"}
-    assert obs["environment_state"].shape == (21,) and obs["agent_pos"].shape == (14,)
+    assert obs["environment_state"].shape == (21,) and obs["agent_pos"].shape == (21,)
     env.close()
 
 
