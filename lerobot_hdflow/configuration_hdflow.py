@@ -81,6 +81,9 @@ class HDFlowConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
+    # Lower bound on the standard deviations that MEAN_STD state/environment features are divided by, in the
+    # dataset's units (see processor_hdflow.normalization_stats); 0 turns it off.
+    state_std_floor: float = 0.01
     success_key: str = "episode_success"
     goal_key_prefix: str = "observation.goal."
     variant: str = "hdflow"
@@ -264,6 +267,8 @@ class HDFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"Linear betas need 0 < beta_start < beta_end < 1, got ({self.beta_start}, {self.beta_end})."
             )
+        if not self.state_std_floor >= 0:
+            raise ValueError(f"`state_std_floor` must be >= 0 (0 disables it), got {self.state_std_floor}.")
         if self.replan_interval is not None and not 0 < self.replan_interval <= self.subgoal_interval:
             raise ValueError(
                 f"`replan_interval` must be in [1, subgoal_interval={self.subgoal_interval}] (a planned segment "

@@ -37,7 +37,7 @@ from torch import Tensor
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
 
-from .processor_hdflow import goal_aliased_stats
+from .processor_hdflow import normalization_stats
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ def make_observation_normalizer(config, dataset_stats) -> PolicyProcessorPipelin
     step = NormalizerProcessorStep(
         features={**config.input_features, **config.output_features},
         norm_map=config.normalization_mapping,
-        stats=goal_aliased_stats(config, dataset_stats),
+        stats=normalization_stats(config, dataset_stats),
     )
     return PolicyProcessorPipeline(steps=[step], name="hdflow_latent_normalizer")
 

@@ -4,7 +4,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from lerobot.configs import PipelineFeatureType, PolicyFeature
+from lerobot.configs import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -54,16 +54,32 @@ class FeatureCheckProcessorStep(ObservationProcessorStep):
         return features
 
 
-def goal_aliased_stats(config: HDFlowConfig, dataset_stats: dict | None) -> dict | None:
-    """Dataset statistics where each goal key (``observation.goal.<name>``) uses the statistics of the
-    observation it stands for (``observation.<name>``), so goals are normalised like observations (a goal
-    feature that is constant over the dataset would otherwise be divided by a zero deviation)."""
-    if dataset_stats is None or not config.goal_features:
-        return dataset_stats
+def normalization_stats(config: HDFlowConfig, dataset_stats: dict | None) -> dict | None:
+    """The dataset statistics the policy normalises with.
+
+    - Standard deviations of MEAN_STD-normalised state and environment features are floored at
+      ``config.state_std_floor``: a dimension that barely moves in the data (a part's height on the table,
+      the components of a quaternion that stays near identity) would otherwise turn sub-millimetre jitter
+      into many standard deviations, which dominates the reconstruction loss and puts unseen inputs in
+      front of the encoder at inference.
+    - Each goal key (``observation.goal.<name>``) uses the statistics of the observation it stands for
+      (``observation.<name>``), so goals are normalised like observations (a goal feature that is constant
+      over the dataset would otherwise be divided by a zero deviation).
+    """
+    if dataset_stats is None:
+        return None
     stats = dict(dataset_stats)
+    floored_types = {FeatureType.STATE, FeatureType.ENV}
+    for key, feature in config.input_features.items():
+        mode = config.normalization_mapping.get(feature.type.value)
+        if feature.type in floored_types and mode == NormalizationMode.MEAN_STD and key in stats:
+            entry = dict(stats[key])
+            std = torch.as_tensor(entry["std"], dtype=torch.float32)
+            entry["std"] = std.clamp(min=config.state_std_floor)
+            stats[key] = entry
     for goal_key, target in config.goal_features.items():
-        if target in dataset_stats:
-            stats[goal_key] = dataset_stats[target]
+        if target in stats:
+            stats[goal_key] = stats[target]
     return stats
 
 
@@ -79,7 +95,7 @@ def make_hdflow_pre_post_processors(
     Input side: rename observations (identity by default), add a batch dimension to unbatched
     observations, move to ``config.device``, normalise inputs and actions with the dataset statistics
     and ``config.normalization_mapping`` (goal keys with the statistics of the observation they stand for,
-    see `goal_aliased_stats`). Output side: unnormalise actions, move them to the CPU.
+    with the deviation floor and goal aliasing of `normalization_stats`). Output side: unnormalise actions, move them to the CPU.
 
     A `FeatureCheckProcessorStep` right after renaming checks the world model's observation features
     and their shapes first (clear errors for checkpoints evaluated on other tasks or observation types).
@@ -88,7 +104,7 @@ def make_hdflow_pre_post_processors(
     built from the same statistics and mapping (see `latent_dataset.make_observation_normalizer`), so
     the planners see the latents the policy sees at inference.
     """
-    steps = make_default_policy_processor_steps(config, goal_aliased_stats(config, dataset_stats))
+    steps = make_default_policy_processor_steps(config, normalization_stats(config, dataset_stats))
     check = FeatureCheckProcessorStep(
         features={k: list(ft.shape) for k, ft in config.world_model_input_features.items()}
     )

@@ -13,12 +13,49 @@ def test_preprocessor_normalises_inputs_and_actions_and_postprocessor_undoes_it(
     batch = pre(dict(raw))
     stats = meta.stats
     state = stats["observation.state"]
-    expected = (raw["observation.state"] - torch.as_tensor(state["mean"])) / (torch.as_tensor(state["std"]) + 1e-8)
+    std = torch.as_tensor(state["std"]).clamp(min=policy.config.state_std_floor)
+    expected = (raw["observation.state"] - torch.as_tensor(state["mean"])) / (std + 1e-8)
     torch.testing.assert_close(batch["observation.state"], expected.float())
     lo, hi = torch.as_tensor(stats["action"]["min"]), torch.as_tensor(stats["action"]["max"])
     assert batch["action"].min() >= -1 - 1e-5 and batch["action"].max() <= 1 + 1e-5
     torch.testing.assert_close(post(batch["action"]), raw["action"], atol=1e-5, rtol=1e-5)
     assert torch.all(hi >= lo)
+
+
+def test_near_constant_state_dims_are_divided_by_the_deviation_floor(point_dataset, tmp_path):
+    """A dimension that barely moves in the data is not blown up: its deviation is floored, in training
+    (preprocessor and the latent dataset's normaliser) and in the saved processor an evaluation loads."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_hdflow.processor_hdflow import make_hdflow_pre_post_processors, normalization_stats
+
+    policy, _, _, meta = make_tiny(point_dataset)
+    cfg = policy.config
+    stats = {k: dict(v) for k, v in meta.stats.items()}
+    std = torch.as_tensor(stats["observation.environment_state"]["std"]).clone().float()
+    std[0] = 1e-5  # e.g. a part's height on the table
+    stats["observation.environment_state"]["std"] = std
+    floored = normalization_stats(cfg, stats)["observation.environment_state"]["std"]
+    assert floored[0] == cfg.state_std_floor and torch.equal(floored[1:], std[1:].clamp(min=cfg.state_std_floor))
+    assert torch.equal(torch.as_tensor(normalization_stats(cfg, stats)["action"]["min"]),
+                       torch.as_tensor(stats["action"]["min"]))  # actions keep their statistics
+    pre, post = make_hdflow_pre_post_processors(cfg, stats)
+    raw = next(training_batches(point_dataset, cfg))
+    mean = torch.as_tensor(stats["observation.environment_state"]["mean"]).float()
+    jitter = dict(raw)
+    jitter["observation.environment_state"] = raw["observation.environment_state"].clone()
+    jitter["observation.environment_state"][..., 0] = mean[0] + 1e-3
+    out = pre(dict(jitter))["observation.environment_state"][..., 0]
+    torch.testing.assert_close(out, torch.full_like(out, 1e-3 / cfg.state_std_floor), rtol=1e-3, atol=1e-4)
+    normalised = make_observation_normalizer(cfg, stats)(dict(jitter))
+    torch.testing.assert_close(normalised["observation.environment_state"][..., 0], out)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    loaded, _ = make_pre_post_processors(cfg, pretrained_path=str(tmp_path))
+    torch.testing.assert_close(loaded(dict(jitter))["observation.environment_state"][..., 0], out)
+    cfg.state_std_floor = 0.0
+    unfloored = normalization_stats(cfg, stats)["observation.environment_state"]["std"]
+    assert torch.equal(torch.as_tensor(unfloored).float(), std)
 
 
 def test_latent_dataset_normaliser_matches_the_preprocessor(point_dataset):
@@ -44,7 +81,8 @@ def test_goal_keys_are_normalised_like_the_observation_and_condition_the_plan(da
     obs = pre(observation(data, batch_size=2))
     state = meta.stats["observation.state"]
     goal_state = torch.tensor([*GOAL, 0.0, 0.0])
-    expected = (goal_state - torch.as_tensor(state["mean"])) / (torch.as_tensor(state["std"]) + 1e-8)
+    std = torch.as_tensor(state["std"]).clamp(min=policy.config.state_std_floor)
+    expected = (goal_state - torch.as_tensor(state["mean"])) / (std + 1e-8)
     torch.testing.assert_close(obs["observation.goal.state"][0], expected.float())
     goal = policy._goal_latent(obs, 2)
     goal_obs = {k: obs[g] for g, k in policy.config.goal_features.items()}
