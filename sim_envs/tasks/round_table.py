@@ -220,9 +220,6 @@ class RoundTableTask(AssemblyTask):
         self.leg_geoms = self.body_geoms(self.leg_body)
         self.base_geoms = self.body_geoms(self.base_body)
         self.hub_geoms = {model.geom("base_hub").id}
-        self.pad_geoms = [model.geom(f"panda_{s}finger_pad").id for s in ("left", "right")]
-        self.robot_geoms = {g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name.startswith("panda_")}
-        self.finger_qpos = model.jnt_qposadr[model.joint("panda_finger_joint1").id]
 
     # ----- initial layout -------------------------------------------------------------------------
     def sample_layout(self, rng: np.random.Generator, randomness: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -317,27 +314,18 @@ class RoundTableTask(AssemblyTask):
             "round_table_base": self.base_assembled(),
         }
 
-    def _held(self, geoms: set[int], bottom_z: float) -> bool:
-        return bool(
-            bottom_z > 0.015
-            and self.contacting({self.pad_geoms[0]}, geoms)
-            and self.contacting({self.pad_geoms[1]}, geoms)
-        )
-
     def leg_grasped(self) -> bool:
         d = self.data
         bottom_z = d.xpos[self.leg_body][2] - LEG_HALF_LENGTH * abs(body_axis(d, self.leg_body)[2])
-        return self._held(self.leg_geoms, float(bottom_z))
+        return self.pads_hold(self.leg_geoms, float(bottom_z))
 
     def base_grasped(self) -> bool:
         d = self.data
         bottom_z = d.xpos[self.base_body][2] - FOOT_THICKNESS * abs(body_axis(d, self.base_body)[2])
-        return self._held(self.hub_geoms, float(bottom_z))
+        return self.pads_hold(self.hub_geoms, float(bottom_z))
 
     def released(self) -> bool:
-        width = 2 * float(self.data.qpos[self.finger_qpos])
-        untouched = not self.contacting(self.robot_geoms, self.leg_geoms | self.base_geoms)
-        return untouched and width > 2 * HUB_RADIUS + 0.005
+        return self.hand_clear(self.leg_geoms | self.base_geoms, 2 * HUB_RADIUS + 0.005)
 
     def phase_done(self, phase: int) -> bool:
         checks = (
