@@ -43,6 +43,12 @@ def furniture_default_mjcf(class_name: str, contype: int, conaffinity: int) -> s
   </default>"""
 
 
+def materials_mjcf(rgba: dict[str, str]) -> str:
+    """An `<asset>` section of plain-colour materials: name -> "r g b a"."""
+    lines = "".join(f'\n    <material name="{name}" rgba="{colour}"/>' for name, colour in rgba.items())
+    return f"\n  <asset>{lines}\n  </asset>"
+
+
 def fixture_mjcf(contype: int, conaffinity: int) -> str:
     """The fixture's three walls as worldbody geoms (material `fixture_mat` of the scene, robot.py),
     with the task's collision bits (walls need not collide with the table or with each other)."""

@@ -55,6 +55,7 @@ from sim_envs.tasks.base import (
     ScrewThread,
     fixture_mjcf,
     furniture_default_mjcf,
+    materials_mjcf,
     wrap_angle,
 )
 
@@ -241,6 +242,16 @@ class Rail:
         return self.latched
 
 
+# The parts' plain-colour materials: name -> rgba.
+MATERIALS = {
+    "cabinet_wood": "0.82 0.72 0.56 1",
+    "door_mat": "0.62 0.48 0.34 1",
+    "top_mat": "0.72 0.58 0.42 1",
+    "rail_mat": "0.55 0.55 0.6 1",
+    "stand_mat": "0.35 0.4 0.5 1",
+}
+
+
 class CabinetTask(AssemblyTask):
     name = "cabinet"
     description = (
@@ -372,13 +383,7 @@ class CabinetTask(AssemblyTask):
         )
         return f"""
 <mujoco>
-  <asset>
-    <material name="cabinet_wood" rgba="0.82 0.72 0.56 1"/>
-    <material name="door_mat" rgba="0.62 0.48 0.34 1"/>
-    <material name="top_mat" rgba="0.72 0.58 0.42 1"/>
-    <material name="rail_mat" rgba="0.55 0.55 0.6 1"/>
-    <material name="stand_mat" rgba="0.35 0.4 0.5 1"/>
-  </asset>
+  {materials_mjcf(MATERIALS)}
   {furniture_default_mjcf("cabinet", *PART_BITS)}
   {furniture_default_mjcf("cabinet_body", *BODY_BITS)}
   {furniture_default_mjcf("cabinet_stand", *STAND_BITS)}

@@ -39,6 +39,7 @@ from sim_envs.tasks.base import (
     body_axis,
     fixture_mjcf,
     furniture_default_mjcf,
+    materials_mjcf,
     round_foot_mjcf,
 )
 
@@ -124,6 +125,15 @@ def _box(c, s, extra: str = "") -> str:
     return f'<geom type="box" pos="{c[0]:.5f} {c[1]:.5f} {c[2]:.5f}" size="{s[0]:.5f} {s[1]:.5f} {s[2]:.5f}" {extra}/>'
 
 
+# The parts' plain-colour materials: name -> rgba.
+MATERIALS = {
+    "lamp_wood": "0.8 0.7 0.55 1",
+    "lamp_metal": "0.7 0.7 0.72 1",
+    "glass_mat": "0.95 0.95 0.8 1",
+    "hood_mat": "0.35 0.55 0.45 1",
+}
+
+
 class LampTask(AssemblyTask):
     name = "lamp"
     description = (
@@ -157,12 +167,7 @@ class LampTask(AssemblyTask):
         )
         return f"""
 <mujoco>
-  <asset>
-    <material name="lamp_wood" rgba="0.8 0.7 0.55 1"/>
-    <material name="lamp_metal" rgba="0.7 0.7 0.72 1"/>
-    <material name="glass_mat" rgba="0.95 0.95 0.8 1"/>
-    <material name="hood_mat" rgba="0.35 0.55 0.45 1"/>
-  </asset>
+  {materials_mjcf(MATERIALS)}
   {furniture_default_mjcf("lamp", *PART_BITS)}
   <worldbody>
     {fixture_mjcf(*WALL_BITS)}

@@ -30,6 +30,7 @@ from sim_envs.tasks.base import (
     body_axis,
     fixture_mjcf,
     furniture_default_mjcf,
+    materials_mjcf,
     wrap_angle,
     yaw_of,
 )
@@ -67,6 +68,13 @@ def _tabletop_boxes() -> list[tuple[tuple[float, float, float], tuple[float, flo
     return boxes
 
 
+# The parts' plain-colour materials: name -> rgba.
+MATERIALS = {
+    "furniture_wood": "0.85 0.75 0.6 1",
+    "leg_mat": "0.75 0.62 0.45 1",
+}
+
+
 class OneLegTask(AssemblyTask):
     name = "one_leg"
     description = "Push the square tabletop into the corner of the fixture, then insert a leg into a hole and screw it in."
@@ -102,10 +110,7 @@ class OneLegTask(AssemblyTask):
         return f"""
 <mujoco>
   <option jacobian="sparse"/>
-  <asset>
-    <material name="furniture_wood" rgba="0.85 0.75 0.6 1"/>
-    <material name="leg_mat" rgba="0.75 0.62 0.45 1"/>
-  </asset>
+  {materials_mjcf(MATERIALS)}
   {furniture_default_mjcf("furniture", contype=1, conaffinity=3)}
   <worldbody>
     {fixture_mjcf(contype=12, conaffinity=6)}

@@ -42,6 +42,7 @@ from sim_envs.tasks.base import (
     body_axis,
     fixture_mjcf,
     furniture_default_mjcf,
+    materials_mjcf,
     round_foot_mjcf,
 )
 
@@ -112,6 +113,15 @@ def _box(c, s, bits: tuple[int, int], extra: str = "") -> str:
     )
 
 
+# The parts' plain-colour materials: name -> rgba.
+MATERIALS = {
+    "round_wood": "0.82 0.68 0.5 1",
+    "leg_mat": "0.7 0.55 0.4 1",
+    "base_mat": "0.45 0.32 0.22 1",
+    "stud_mat": "0.65 0.65 0.68 1",
+}
+
+
 class RoundTableTask(AssemblyTask):
     name = "round_table"
     description = (
@@ -168,12 +178,7 @@ class RoundTableTask(AssemblyTask):
         )
         return f"""
 <mujoco>
-  <asset>
-    <material name="round_wood" rgba="0.82 0.68 0.5 1"/>
-    <material name="leg_mat" rgba="0.7 0.55 0.4 1"/>
-    <material name="base_mat" rgba="0.45 0.32 0.22 1"/>
-    <material name="stud_mat" rgba="0.65 0.65 0.68 1"/>
-  </asset>
+  {materials_mjcf(MATERIALS)}
   {furniture_default_mjcf("round_table", *SOLE_BITS)}
   <worldbody>
     {fixture_mjcf(*WALL_BITS)}
