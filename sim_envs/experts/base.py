@@ -17,6 +17,8 @@ A skill's `then` (and `give_up`) is the next state: a name, or a callable return
 where the expert decides (e.g. re-check the push and retry). A new task's expert subclasses `Expert`,
 draws its failure-mode parameters in `_reset_script()`, registers its skills with `self.add(...)` in
 phase order, wiring each skill's `then` to the next one's first state, and starts with `self.go(...)`.
+Pieces several scripts share: `add_corner_pushes` (a round part into the fixture corner, re-checked),
+`draw_fault_offsets` (where a missed grasp or a misaligned placement lands) and `grasp_point_below`.
 The special state "stopped" holds the hand still (early_stop, a skipped phase at the end).
 
 An expert is a closed-loop finite-state machine over the env's privileged state (part poses, the
@@ -44,6 +46,15 @@ OPEN, CLOSE = -1.0, 1.0
 Z_PUSH = 0.013  # TCP height while pushing: fingertips 4 mm above the table
 PAD_HALF = 0.012  # finger pad half thickness in the pushing direction
 FINGERTIP_BELOW_TCP = 0.009  # the pads' lower ends, below the TCP along the fingers
+# Pushes of a round part into the fixture corner, in order: (direction, hand heading with the pads facing
+# it). Against the back wall, along it against the right wall, then diagonally into the corner: the -y
+# push lets the part drift off the back wall, the diagonal push seats it against both.
+CORNER_PUSHES = {
+    "px": (np.array([1.0, 0.0]), 0.0),
+    "py": (np.array([0.0, -1.0]), np.pi / 2),
+    "pc": (np.array([1.0, -1.0]) / np.sqrt(2), -np.pi / 4),
+}
+CORNER_TOLERANCE = 0.004  # the expert's own check of a corner push, tighter than the tasks' 1 cm
 
 Next = str | Callable[[], str | None] | None
 
@@ -187,6 +198,57 @@ class Expert:
             return CLOSE
         self.dropped = self.dropped or self.t >= self.drop_step
         return OPEN if self.dropped else CLOSE
+
+    def part_pos(self, body: int) -> np.ndarray:
+        return self.env.data.xpos[body].copy()
+
+    def part_axis(self, body: int) -> np.ndarray:
+        """The body's local z axis, world frame."""
+        return self.env.data.xmat[body].reshape(3, 3)[:, 2].copy()
+
+    # ----- pieces of the task scripts ----------------------------------------------------------------
+    def draw_fault_offsets(self, missed_grasp: tuple[float, float], misalignment: dict[str, tuple[float, float]]) -> None:
+        """Set `grasp_offset` and `place_offset` (xy, per part of `misalignment`) for the fault on `faulty_part`.
+
+        missed_grasp: the grasp lands a uniform `missed_grasp` distance beside the part along world x
+        (the fingers close along world y at heading 0, so they close beside it); misalignment: the
+        part is placed a uniform `misalignment[part]` distance off its target, in a random direction.
+        Zero for every other part and failure mode (the direction is drawn in any case).
+        """
+        rng = self.rng
+        direction = rng.uniform(-np.pi, np.pi)
+        self.grasp_offset = {part: np.zeros(2) for part in misalignment}
+        self.place_offset = {part: np.zeros(2) for part in misalignment}
+        if self.failure_mode == "missed_grasp":
+            self.grasp_offset[self.faulty_part] = np.array([rng.choice([-1, 1]) * rng.uniform(*missed_grasp), 0.0])
+        if self.failure_mode == "misalignment":
+            reach = rng.uniform(*misalignment[self.faulty_part])
+            self.place_offset[self.faulty_part] = reach * np.array([np.cos(direction), np.sin(direction)])
+
+    def grasp_point_below(self, part: str, top: np.ndarray, below: float) -> np.ndarray:
+        """The TCP goal `below` under the part's `top` point, shifted by the part's grasp offset."""
+        off = self.grasp_offset[part]
+        return np.array([top[0] + off[0], top[1] + off[1], top[2] - below])
+
+    def add_corner_pushes(self, part_xy: Callable[[], np.ndarray], radius: float, goal_xy: np.ndarray,
+                          then: str, z_safe: float, max_rounds: int) -> None:
+        """Register the CORNER_PUSHES of a round part of `radius` (states px_*, py_*, pc_*), each aimed
+        through its centre. After the last one the expert goes to `then`; without a failure mode it
+        first pushes all three again (up to `max_rounds` rounds in all) while the part is more than
+        CORNER_TOLERANCE from `goal_xy`."""
+        self.push_rounds = 0
+
+        def after_pushes() -> str:
+            self.push_rounds += 1
+            error = np.linalg.norm(part_xy() - goal_xy)
+            retry = self.recover and error > CORNER_TOLERANCE and self.push_rounds < max_rounds
+            return "px_above" if retry else then
+
+        order = list(CORNER_PUSHES)
+        for push, nxt in zip(order, [*(f"{p}_above" for p in order[1:]), after_pushes]):
+            u, heading = CORNER_PUSHES[push]
+            self.add(Push(self, push, part_xy=part_xy, reach=lambda: radius, direction=u, heading=heading,
+                          goal_xy=goal_xy, then=nxt, z_safe=z_safe, standoff=0.03))
 
     def _reset_script(self) -> None:
         raise NotImplementedError

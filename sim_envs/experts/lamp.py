@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_envs.experts.base import Carry, Expert, Grasp, Push, Release, Screw, ThreadInsert
+from sim_envs.experts.base import Carry, Expert, Grasp, Release, Screw, ThreadInsert
 from sim_envs.tasks.lamp import (
     ASSEMBLED_BASE_XY,
     BULB_TOP,
@@ -31,21 +31,12 @@ BULB_GRASP_BELOW_TOP = 0.02  # TCP this far below the bulb's top: pads on the gl
 KNOB_GRASP_BELOW_TOP = 0.02  # TCP this far below the knob's top: fingertips above the hood's top plate
 MAX_SCREW_TURNS = 5  # regrasp turns before giving up (seating the bulb takes three)
 MAX_TRIES = 3
-# Pushes of the round foot, in order: (direction, hand heading with the pads facing it). Against the
-# back wall, then along it against the right wall, then diagonally into the corner: the -y push lets
-# the foot drift off the back wall by up to a centimetre, the diagonal push seats it against both.
-PUSHES = {
-    "px": (np.array([1.0, 0.0]), 0.0),
-    "py": (np.array([0.0, -1.0]), np.pi / 2),
-    "pc": (np.array([1.0, -1.0]) / np.sqrt(2), -np.pi / 4),
-}
-CORNER_TOLERANCE = 0.004  # the expert's own check of the push, tighter than the task's 1 cm
 
 
 class LampExpert(Expert):
     def _reset_script(self) -> None:
         task = self.task = self.env.assembly
-        self.push_rounds = self.place_rounds = 0
+        self.place_rounds = 0
         fm, rng = self.failure_mode, self.rng
         # Which part a grasp/alignment fault hits.
         self.faulty_part = str(rng.choice(["bulb", "hood"])) if fm in ("missed_grasp", "dropped_grasp", "misalignment") else None
@@ -55,25 +46,12 @@ class LampExpert(Expert):
         skip = rng.choice(["push", "screw", "hood"]) if fm == "skip_phase" else None
         self.noise_step = int(rng.integers(40, 400)) if fm == "noise_burst" else None
         self.drop_step = int(rng.integers(2, 12)) if fm == "dropped_grasp" else None
-        direction = rng.uniform(-np.pi, np.pi)
-        unit = np.array([np.cos(direction), np.sin(direction)])
-        # Fingers close along world y at heading 0: a 3.5-4.5 cm offset along x closes them beside the part.
-        self.grasp_offset = {"bulb": np.zeros(2), "hood": np.zeros(2)}
-        self.place_offset = {"bulb": np.zeros(2), "hood": np.zeros(2)}
-        if fm == "missed_grasp":
-            self.grasp_offset[self.faulty_part] = np.array([rng.choice([-1, 1]) * rng.uniform(0.035, 0.045), 0.0])
-        if fm == "misalignment":
-            # The bulb lands on the collar rim beside the socket; the hood half off the foot.
-            reach = rng.uniform(0.012, 0.018) if self.faulty_part == "bulb" else rng.uniform(0.045, 0.06)
-            self.place_offset[self.faulty_part] = reach * unit
-
-        order = list(PUSHES)
-        for push, nxt in zip(order, [*(f"{p}_above" for p in order[1:]), self._after_pushes]):
-            u, heading = PUSHES[push]
-            self.add(Push(self, push, part_xy=self._base_xy, reach=lambda: FOOT_RADIUS, direction=u, heading=heading,
-                          goal_xy=ASSEMBLED_BASE_XY, then=nxt, z_safe=Z_SAFE, standoff=0.03))
+        # The bulb lands on the collar rim beside the socket; the hood half off the foot.
+        self.draw_fault_offsets(missed_grasp=(0.035, 0.045), misalignment={"bulb": (0.012, 0.018), "hood": (0.045, 0.06)})
+        self.add_corner_pushes(self._base_xy, FOOT_RADIUS, ASSEMBLED_BASE_XY, then="bulb_above", z_safe=Z_SAFE,
+                               max_rounds=MAX_TRIES)
         bulb = {"point": task.bulb_bottom, "held": task.bulb_grasped, "target_xy": self._socket_xy}
-        hood = {"point": lambda: self._pos(task.hood_body), "held": task.hood_grasped, "target_xy": self._hood_goal_xy}
+        hood = {"point": lambda: self.part_pos(task.hood_body), "held": task.hood_grasped, "target_xy": self._hood_goal_xy}
         after_insert = "bulb_release" if skip == "screw" else "screw_open"
         self.add(
             Grasp(self, "bulb", point=lambda: self._grasp_point("bulb"), held=task.bulb_grasped, lift_z=Z_SAFE,
@@ -93,27 +71,18 @@ class LampExpert(Expert):
         self.go("bulb_above" if skip == "push" else "px_above")
 
     # ----- privileged state ------------------------------------------------------------------------
-    def _pos(self, body: int) -> np.ndarray:
-        return self.env.data.xpos[body].copy()
-
     def _base(self) -> np.ndarray:
-        return self._pos(self.task.base_body)
+        return self.part_pos(self.task.base_body)
 
     def _base_xy(self) -> np.ndarray:
         return self._base()[:2]
 
-    def _axis(self, body: int) -> np.ndarray:
-        return self.env.data.xmat[body].reshape(3, 3)[:, 2].copy()
-
     def _grasp_point(self, part: str) -> np.ndarray:
         if part == "bulb":
-            top = self.task.bulb_bottom() + (SCREW_HALF_LENGTH + BULB_TOP) * self._axis(self.task.bulb_body)
-            below = BULB_GRASP_BELOW_TOP
-        else:
-            top = self._pos(self.task.hood_body) + HOOD_TOP * self._axis(self.task.hood_body)
-            below = KNOB_GRASP_BELOW_TOP
-        off = self.grasp_offset[part]
-        return np.array([top[0] + off[0], top[1] + off[1], top[2] - below])
+            top = self.task.bulb_bottom() + (SCREW_HALF_LENGTH + BULB_TOP) * self.part_axis(self.task.bulb_body)
+            return self.grasp_point_below(part, top, BULB_GRASP_BELOW_TOP)
+        top = self.part_pos(self.task.hood_body) + HOOD_TOP * self.part_axis(self.task.hood_body)
+        return self.grasp_point_below(part, top, KNOB_GRASP_BELOW_TOP)
 
     def _socket_xy(self) -> np.ndarray:
         return self._base()[:2] + self.place_offset["bulb"]
@@ -122,12 +91,6 @@ class LampExpert(Expert):
         return self._base()[:2] + self.place_offset["hood"]
 
     # ----- the expert's own checks ------------------------------------------------------------------
-    def _after_pushes(self) -> str:
-        self.push_rounds += 1
-        error = np.linalg.norm(self._base_xy() - ASSEMBLED_BASE_XY)
-        retry = self.recover and error > CORNER_TOLERANCE and self.push_rounds < MAX_TRIES
-        return "px_above" if retry else "bulb_above"
-
     def _after_place(self) -> str | None:
         """Once retreated from the hood: place it again if it is not on the base (None: stay)."""
         self.place_rounds += 1

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_envs.experts.base import Carry, Expert, Grasp, Push, Release, Screw, ThreadInsert
+from sim_envs.experts.base import Carry, Expert, Grasp, Release, Screw, ThreadInsert
 from sim_envs.tasks.round_table import (
     ASSEMBLED_TOP_XY,
     BASE_TOP,
@@ -37,21 +37,11 @@ LEG_GRASP_BELOW_TOP = 0.03  # TCP this far below the leg's top end
 HUB_GRASP_BELOW_TOP = 0.015  # TCP this far below the hub's top: fingertips above the foot disc
 MAX_SCREW_TURNS = 5  # regrasp turns before giving up (seating a thread takes three)
 MAX_TRIES = 3
-# Pushes of the round tabletop, in order: (direction, hand heading with the pads facing it). Against
-# the back wall, along it against the right wall, then diagonally into the corner (the -y push lets it
-# drift off the back wall, the diagonal push seats it against both).
-PUSHES = {
-    "px": (np.array([1.0, 0.0]), 0.0),
-    "py": (np.array([0.0, -1.0]), np.pi / 2),
-    "pc": (np.array([1.0, -1.0]) / np.sqrt(2), -np.pi / 4),
-}
-CORNER_TOLERANCE = 0.004  # the expert's own check of the push, tighter than the task's 1 cm
 
 
 class RoundTableExpert(Expert):
     def _reset_script(self) -> None:
         task = self.task = self.env.assembly
-        self.push_rounds = 0
         fm, rng = self.failure_mode, self.rng
         self.faulty_part = str(rng.choice(["leg", "base"])) if fm in ("missed_grasp", "dropped_grasp", "misalignment") else None
         self.stop_at = (
@@ -63,23 +53,10 @@ class RoundTableExpert(Expert):
         self.noise_state = str(rng.choice(["leg_carry", "leg_insert", "base_carry", "base_insert"])) if fm == "noise_burst" else None
         self.noise_delay = int(rng.integers(0, 6))
         self.drop_step = int(rng.integers(2, 12)) if fm == "dropped_grasp" else None
-        direction = rng.uniform(-np.pi, np.pi)
-        unit = np.array([np.cos(direction), np.sin(direction)])
-        # Fingers close along world y at heading 0: an offset along x closes them beside the part.
-        self.grasp_offset = {"leg": np.zeros(2), "base": np.zeros(2)}
-        self.place_offset = {"leg": np.zeros(2), "base": np.zeros(2)}
-        if fm == "missed_grasp":
-            self.grasp_offset[self.faulty_part] = np.array([rng.choice([-1, 1]) * rng.uniform(0.04, 0.05), 0.0])
-        if fm == "misalignment":
-            # The leg lands on the tabletop beside the hole; the base on the leg's end beside the stud.
-            reach = rng.uniform(0.018, 0.026) if self.faulty_part == "leg" else rng.uniform(0.012, 0.018)
-            self.place_offset[self.faulty_part] = reach * unit
-
-        order = list(PUSHES)
-        for push, nxt in zip(order, [*(f"{p}_above" for p in order[1:]), self._after_pushes]):
-            u, heading = PUSHES[push]
-            self.add(Push(self, push, part_xy=self._top_xy, reach=lambda: TOP_RADIUS, direction=u, heading=heading,
-                          goal_xy=ASSEMBLED_TOP_XY, then=nxt, z_safe=Z_SAFE, standoff=0.03))
+        # The leg lands on the tabletop beside the hole; the base on the leg's end beside the stud.
+        self.draw_fault_offsets(missed_grasp=(0.04, 0.05), misalignment={"leg": (0.018, 0.026), "base": (0.012, 0.018)})
+        self.add_corner_pushes(self._top_xy, TOP_RADIUS, ASSEMBLED_TOP_XY, then="leg_above", z_safe=Z_SAFE,
+                               max_rounds=MAX_TRIES)
         leg = {"point": task.leg_bottom, "held": task.leg_grasped, "target_xy": self._hole_xy}
         base = {"point": self._base_pos, "held": task.base_grasped, "target_xy": self._stud_xy}
         after_leg_insert = "leg_release" if self.skip == "leg_screw" else "leg_screw_open"
@@ -109,28 +86,22 @@ class RoundTableExpert(Expert):
             self.noise_step = self.steps + 1 + self.noise_delay  # checked at the start of the next act()
 
     # ----- privileged state ------------------------------------------------------------------------
-    def _pos(self, body: int) -> np.ndarray:
-        return self.env.data.xpos[body].copy()
-
-    def _axis(self, body: int) -> np.ndarray:
-        return self.env.data.xmat[body].reshape(3, 3)[:, 2].copy()
-
     def _top_xy(self) -> np.ndarray:
-        return self._pos(self.task.top_body)[:2]
+        return self.part_pos(self.task.top_body)[:2]
 
     def _top_surface_z(self) -> float:
-        return float(self._pos(self.task.top_body)[2] + TOP_HALF_THICKNESS)
+        return float(self.part_pos(self.task.top_body)[2] + TOP_HALF_THICKNESS)
 
     def _hole_xy(self) -> np.ndarray:
         return self._top_xy() + self.place_offset["leg"]
 
     def _base_pos(self) -> np.ndarray:
         """The base's seating point (its origin: the socket's ceiling)."""
-        return self._pos(self.task.base_body)
+        return self.part_pos(self.task.base_body)
 
     def _stud_seat(self) -> np.ndarray:
         """Where the stud's seat (the base thread's follower floor) is now, world frame."""
-        return self._pos(self.task.base_thread.follower_body)
+        return self.part_pos(self.task.base_thread.follower_body)
 
     def _stud_xy(self) -> np.ndarray:
         return self._stud_seat()[:2] + self.place_offset["base"]
@@ -140,17 +111,6 @@ class RoundTableExpert(Expert):
 
     def _grasp_point(self, part: str) -> np.ndarray:
         if part == "leg":
-            top, below = self.task.leg_top(), LEG_GRASP_BELOW_TOP
-        else:
-            top = self._base_pos() + BASE_TOP * self._axis(self.task.base_body)
-            below = HUB_GRASP_BELOW_TOP
-        off = self.grasp_offset[part]
-        return np.array([top[0] + off[0], top[1] + off[1], top[2] - below])
-
-    # ----- the expert's own checks ------------------------------------------------------------------
-    def _after_pushes(self) -> str:
-        self.push_rounds += 1
-        error = np.linalg.norm(self._top_xy() - ASSEMBLED_TOP_XY)
-        retry = self.recover and error > CORNER_TOLERANCE and self.push_rounds < MAX_TRIES
-        return "px_above" if retry else "leg_above"
-
+            return self.grasp_point_below(part, self.task.leg_top(), LEG_GRASP_BELOW_TOP)
+        top = self._base_pos() + BASE_TOP * self.part_axis(self.task.base_body)
+        return self.grasp_point_below(part, top, HUB_GRASP_BELOW_TOP)
