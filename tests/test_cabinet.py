@@ -7,12 +7,17 @@ tested on their own, from set-up states, so a failure points at the mechanism ra
 
 from __future__ import annotations
 
-import itertools
-
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from assembly_helpers import (
+    assert_layout_is_seeded,
+    assert_phases_in_order,
+    expert_where,
+    run_episode,
+    solve,
+)
 from gymnasium.utils.env_checker import check_env
 
 import sim_envs  # noqa: F401  (registers the gym ids)
@@ -50,26 +55,9 @@ PHASE_STATES = (
 )
 
 
-def run_episode(env, expert, seed, steps=None):
-    """Run until the episode ends; returns (final info, [(step, expert state, phases_completed)])."""
-    obs, info = env.reset(seed=seed)
-    expert.reset()
-    trace = []
-    for k in range(steps or env._max_episode_steps):
-        state = expert.state
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
-        trace.append((k, state, info["phases_completed"]))
-        if terminated or truncated:
-            break
-    return info, trace
-
-
 @pytest.fixture(scope="module")
 def solved_low():
-    env = FrankaAssemblyEnv(task="cabinet", randomness="low", render_mode=None)
-    expert = make_expert(env, seed=0)
-    info, trace = run_episode(env, expert, seed=0)
-    return env, expert, info, trace
+    return solve("cabinet")
 
 
 def test_cabinet_registered_with_its_contract():
@@ -92,13 +80,7 @@ def test_gymnasium_env_checker_passes():
 
 
 def test_layout_is_seeded_and_follows_the_randomness_level():
-    def layout(level, seed):
-        env = FrankaAssemblyEnv(task="cabinet", randomness=level, render_mode=None)
-        env.reset(seed=seed)
-        return env.assembly.part_poses()[:, :2].copy(), env.data.mocap_pos[:, :2].copy()
-
-    assert np.array_equal(layout("med", 3)[0], layout("med", 3)[0])
-    assert not np.allclose(layout("med", 3)[0], layout("med", 4)[0])
+    assert_layout_is_seeded("cabinet")
     task = CabinetTask()
     nominal = {"cabinet_body": BODY_NOMINAL, **DOOR_STAND_NOMINAL, "cabinet_top": TOP_STAND_NOMINAL}
     for level, spread, yaw in (("low", 0.015, 0.0), ("med", 0.05, np.pi / 4)):
@@ -203,12 +185,7 @@ def test_top_thread_couples_rotation_to_descent():
 # ----- the expert ---------------------------------------------------------------------------------
 def test_phases_are_detected_in_order_while_the_expert_runs(solved_low):
     _, _, info, trace = solved_low
-    assert info["phases_completed"] == 11
-    phases = [p for _, _, p in trace]
-    assert all(b - a in (0, 1) for a, b in itertools.pairwise(phases))  # one phase at a time, never back
-    for phase, states in enumerate(PHASE_STATES):
-        step, state, _ = next(t for t in trace if t[2] > phase)
-        assert state in states, f"phase {phase} completed at step {step} in expert state {state!r}"
+    assert_phases_in_order(info, trace, PHASE_STATES)
 
 
 def test_expert_solves_low(solved_low):
@@ -244,16 +221,6 @@ def test_expert_solves_med_and_high(level, seed):
     assert info["is_success"], info
 
 
-def _expert_where(env, failure_mode, attribute, value):
-    """An expert whose fault draw (from its seed) set `attribute` to `value`, e.g. the part it hits."""
-    for seed in range(50):
-        expert = make_expert(env, failure_mode=failure_mode, seed=seed)
-        expert.reset()
-        if getattr(expert, attribute) == value:
-            return make_expert(env, failure_mode=failure_mode, seed=seed)
-    raise AssertionError(f"no seed below 50 gives {failure_mode} {attribute}={value!r}")
-
-
 @pytest.mark.parametrize(
     "failure_mode,attribute,value,steps,phases_reached",
     [
@@ -268,6 +235,6 @@ def test_failure_modes_really_fail(failure_mode, attribute, value, steps, phases
     before tipping the body: none of them gets past the phase the fault hits (the part is grasped,
     never inserted)."""
     env = FrankaAssemblyEnv(task="cabinet", randomness="low", render_mode=None, max_episode_steps=steps)
-    info, _ = run_episode(env, _expert_where(env, failure_mode, attribute, value), seed=0)
+    info, _ = run_episode(env, expert_where(env, failure_mode, attribute, value), seed=0)
     assert not info["is_success"] and not info["physics_failure"]
     assert info["phases_completed"] == phases_reached

@@ -8,6 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from assembly_helpers import (
+    assert_layout_is_seeded,
+    assert_parts_near_nominal,
+    assert_phases_in_order,
+    expert_where,
+    run_episode,
+    solve,
+)
 
 from sim_envs.env import FrankaAssemblyEnv
 from sim_envs.experts import make_expert
@@ -30,26 +38,9 @@ PHASE_STATES = (
 )
 
 
-def run_episode(env, expert, seed, steps=None):
-    """Run until the episode ends; returns (final info, [(step, expert state, phases_completed)])."""
-    obs, info = env.reset(seed=seed)
-    expert.reset()
-    trace = []
-    for k in range(steps or env._max_episode_steps):
-        state = expert.state
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
-        trace.append((k, state, info["phases_completed"]))
-        if terminated or truncated:
-            break
-    return info, trace
-
-
 @pytest.fixture(scope="module")
 def solved_low():
-    env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None)
-    expert = make_expert(env, seed=0)
-    info, trace = run_episode(env, expert, seed=0)
-    return env, expert, info, trace
+    return solve("lamp")
 
 
 def test_lamp_registered_with_its_contract():
@@ -63,17 +54,8 @@ def test_lamp_registered_with_its_contract():
 
 
 def test_layout_is_seeded_and_follows_the_randomness_level():
-    def layout(level, seed):
-        env = FrankaAssemblyEnv(task="lamp", randomness=level, render_mode=None)
-        env.reset(seed=seed)
-        return env.assembly.part_poses()[:, :2].copy()
-
-    assert np.array_equal(layout("med", 3), layout("med", 3))
-    assert not np.allclose(layout("med", 3), layout("med", 4))
-    nominal = np.stack([BASE_NOMINAL, BULB_NOMINAL, HOOD_NOMINAL])
-    for seed in range(3):
-        assert np.all(np.abs(layout("low", seed) - nominal) < 0.0155)
-        assert np.all(np.abs(layout("med", seed) - nominal) < 0.0505)
+    assert_layout_is_seeded("lamp")
+    assert_parts_near_nominal("lamp", np.stack([BASE_NOMINAL, BULB_NOMINAL, HOOD_NOMINAL]))
     task = LampTask()
     for seed in range(20):
         base, bulb, hood = task.sample_layout(np.random.default_rng(seed), "high")
@@ -84,12 +66,7 @@ def test_layout_is_seeded_and_follows_the_randomness_level():
 
 def test_phases_are_detected_in_order_while_the_expert_runs(solved_low):
     _, _, info, trace = solved_low
-    assert info["phases_completed"] == 7
-    phases = [p for _, _, p in trace]
-    assert all(b - a in (0, 1) for a, b in zip(phases, phases[1:]))  # one phase at a time, never back
-    for phase, states in enumerate(PHASE_STATES):
-        step, state, _ = next(t for t in trace if t[2] > phase)
-        assert state in states, f"phase {phase} completed at step {step} in expert state {state!r}"
+    assert_phases_in_order(info, trace, PHASE_STATES)
 
 
 def test_expert_solves_low(solved_low):
@@ -127,16 +104,6 @@ def test_assembly_holds_after_release(solved_low):
     assert all(info["assembled_parts"].values())
 
 
-def _expert_where(env, failure_mode, attribute, value):
-    """An expert whose fault draw (from its seed) set `attribute` to `value`, e.g. the part it hits."""
-    for seed in range(50):
-        expert = make_expert(env, failure_mode=failure_mode, seed=seed)
-        expert.reset()
-        if getattr(expert, attribute) == value:
-            return make_expert(env, failure_mode=failure_mode, seed=seed)
-    raise AssertionError(f"no seed below 50 gives {failure_mode} {attribute}={value!r}")
-
-
 @pytest.mark.parametrize(
     "failure_mode,attribute,value,steps,phases_reached",
     [("dropped_grasp", "faulty_part", "bulb", 600, 2), ("early_stop", "stop_at", "bulb_lift", 300, 1)],
@@ -144,7 +111,7 @@ def _expert_where(env, failure_mode, attribute, value):
 def test_failure_modes_really_fail(failure_mode, attribute, value, steps, phases_reached):
     """A dropped bulb, or a demonstrator who stops holding it, never gets the bulb into the socket."""
     env = FrankaAssemblyEnv(task="lamp", randomness="low", render_mode=None, max_episode_steps=steps)
-    info, trace = run_episode(env, _expert_where(env, failure_mode, attribute, value), seed=0)
+    info, trace = run_episode(env, expert_where(env, failure_mode, attribute, value), seed=0)
     assert not info["is_success"] and not info["physics_failure"]
     assert info["phases_completed"] == phases_reached  # base pushed (and bulb lifted), never inserted
     assert not env.assembly.thread.engaged and not info["assembled_parts"]["lamp_bulb"]

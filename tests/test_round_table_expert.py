@@ -6,8 +6,8 @@ the phase, success and hold-after-release tests.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from assembly_helpers import assert_phases_in_order, expert_where, run_episode, solve
 
 from sim_envs.env import FrankaAssemblyEnv
 from sim_envs.experts import make_expert
@@ -25,38 +25,14 @@ PHASE_STATES = (
 )
 
 
-def run_episode(env, expert, seed):
-    """Run until the episode ends; returns (final info, [(step, expert state, phases_completed)])."""
-    obs, info = env.reset(seed=seed)
-    expert.reset()
-    trace = []
-    for k in range(env._max_episode_steps):
-        state = expert.state
-        action = expert.act(obs)
-        assert action.shape == (8,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
-        obs, _, terminated, truncated, info = env.step(action)
-        trace.append((k, state, info["phases_completed"]))
-        if terminated or truncated:
-            break
-    return info, trace
-
-
 @pytest.fixture(scope="module")
 def solved_low():
-    env = FrankaAssemblyEnv(task="round_table", randomness="low", render_mode=None)
-    expert = make_expert(env, seed=0)
-    info, trace = run_episode(env, expert, seed=0)
-    return env, expert, info, trace
+    return solve("round_table")
 
 
 def test_phases_are_detected_in_order_while_the_expert_runs(solved_low):
     _, _, info, trace = solved_low
-    assert info["phases_completed"] == 8
-    phases = [p for _, _, p in trace]
-    assert all(b - a in (0, 1) for a, b in zip(phases, phases[1:]))  # one phase at a time, never back
-    for phase, states in enumerate(PHASE_STATES):
-        step, state, _ = next(t for t in trace if t[2] > phase)
-        assert state in states, f"phase {phase} completed at step {step} in expert state {state!r}"
+    assert_phases_in_order(info, trace, PHASE_STATES)
 
 
 def test_expert_solves_low(solved_low):
@@ -96,16 +72,6 @@ def test_assembly_holds_after_release(solved_low):
     assert all(info["assembled_parts"].values())
 
 
-def _expert_where(env, failure_mode, attribute, value):
-    """An expert whose fault draw (from its seed) set `attribute` to `value`, e.g. the part it hits."""
-    for seed in range(50):
-        expert = make_expert(env, failure_mode=failure_mode, seed=seed)
-        expert.reset()
-        if getattr(expert, attribute) == value:
-            return make_expert(env, failure_mode=failure_mode, seed=seed)
-    raise AssertionError(f"no seed below 50 gives {failure_mode} {attribute}={value!r}")
-
-
 @pytest.mark.parametrize(
     "failure_mode,attribute,value,unassembled",
     [
@@ -120,7 +86,7 @@ def _expert_where(env, failure_mode, attribute, value):
 def test_failure_modes_really_fail(failure_mode, attribute, value, unassembled):
     """Each fault leaves its part unassembled; the expert has finished, so more time would not help."""
     env = FrankaAssemblyEnv(task="round_table", randomness="low", render_mode=None, max_episode_steps=650)
-    info, trace = run_episode(env, _expert_where(env, failure_mode, attribute, value), seed=0)
+    info, trace = run_episode(env, expert_where(env, failure_mode, attribute, value), seed=0)
     assert not info["is_success"] and not info["physics_failure"]
     assert not info["assembled_parts"][unassembled]
     assert trace[-1][1] in ("base_retreat", "stopped")

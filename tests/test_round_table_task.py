@@ -11,6 +11,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from assembly_helpers import assert_layout_is_seeded, assert_parts_near_nominal
 from gymnasium.utils.env_checker import check_env
 
 import sim_envs  # noqa: F401  (registers the gymnasium ids)
@@ -56,17 +57,8 @@ def test_pixel_observations_and_render():
 
 
 def test_layout_is_seeded_and_follows_the_randomness_level():
-    def layout(level, seed):
-        env = FrankaAssemblyEnv(task="round_table", randomness=level, render_mode=None)
-        env.reset(seed=seed)
-        return env.assembly.part_poses()[:, :2].copy()
-
-    assert np.array_equal(layout("med", 3), layout("med", 3))
-    assert not np.allclose(layout("med", 3), layout("med", 4))
-    nominal = np.stack([TABLETOP_NOMINAL, LEG_NOMINAL, BASE_NOMINAL])
-    for seed in range(3):
-        assert np.all(np.abs(layout("low", seed) - nominal) < 0.0155)
-        assert np.all(np.abs(layout("med", seed) - nominal) < 0.0505)
+    assert_layout_is_seeded("round_table")
+    assert_parts_near_nominal("round_table", np.stack([TABLETOP_NOMINAL, LEG_NOMINAL, BASE_NOMINAL]))
     task = RoundTableTask()
     for seed in range(30):
         top, leg, base = task.sample_layout(np.random.default_rng(seed), "high")
