@@ -10,8 +10,9 @@ RUN_ENV := HF_HUB_OFFLINE=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl TOKENIZERS_PARAL
 	PYTHONPATH=$(CURDIR)$${PYTHONPATH:+:$$PYTHONPATH}
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
+DATASETS_ARGS ?=
 
-.PHONY: venv system-deps test demo clean-venv
+.PHONY: venv system-deps test demo datasets clean-venv
 
 venv: $(STAMP)
 
@@ -40,6 +41,12 @@ test: $(STAMP)
 # record -> lerobot-train -> lerobot-eval on one_leg, on CPU; budgets via DEMO_ARGS (see --help).
 demo: $(STAMP)
 	$(RUN_ENV) $(PY) -m lerobot_hdflow.demo $(DEMO_ARGS)
+
+# The paper's datasets: 100 successful + 50 failed `state` episodes per task x level into datasets/<task>_<level>/,
+# cells in parallel, then the expert success table in benchmarks/results/datasets.md. Complete cells are
+# skipped. Options via DATASETS_ARGS (python -m sim_envs.datasets --help), e.g. DATASETS_ARGS=--cabinet-high.
+datasets: $(STAMP)
+	$(RUN_ENV) OMP_NUM_THREADS=1 $(PY) -m sim_envs.datasets $(DATASETS_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)
