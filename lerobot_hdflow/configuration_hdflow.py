@@ -66,7 +66,10 @@ class HDFlowConfig(PreTrainedConfig):
     filtered latent every ``replan_interval`` steps (default H), and earlier when the filtered latent is
     within ``subgoal_reached_distance`` of the first subgoal or farther than ``plan_drift_distance``
     from the planned latent (RMS distances per latent dimension; ``None`` switches a trigger off, which
-    is the paper's plain Algorithm 2). ``idm_current_latent`` says which latent is z_t in
+    is the paper's plain Algorithm 2). ``segment_replan_interval`` (off by default) adds a cheap inner
+    loop: every that many steps the low level alone re-plans the segment from the current filtered latent
+    towards the same first subgoal (no high-level call), so the latents the IDM tracks start from where the
+    robot really is. ``idm_current_latent`` says which latent is z_t in
     a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent, z_{t+1} the planned
     next latent) or "planned" (open loop along the planned segment).
     """
@@ -180,6 +183,7 @@ class HDFlowConfig(PreTrainedConfig):
     replan_interval: int | None = None  # None: every subgoal_interval steps (Algorithm 2)
     subgoal_reached_distance: float | None = None
     plan_drift_distance: float | None = None
+    segment_replan_interval: int | None = None  # None: follow each segment until the next high-level replan
     idm_current_latent: str = "filtered"
 
     # ----- Optimiser (paper: AdamW-style, lr 1e-4, batch 64 via --batch_size=64) -----
@@ -274,6 +278,15 @@ class HDFlowConfig(PreTrainedConfig):
                 f"`replan_interval` must be in [1, subgoal_interval={self.subgoal_interval}] (a planned segment "
                 f"is subgoal_interval steps long) or None, got {self.replan_interval}."
             )
+        if self.segment_replan_interval is not None:
+            if self.variant == "fd":
+                raise ValueError("`segment_replan_interval` re-plans the low level towards the current subgoal; "
+                                 "variant 'fd' has no subgoals (its replan_interval re-plans the whole trajectory).")
+            if not 0 < self.segment_replan_interval < self.effective_replan_interval:
+                raise ValueError(
+                    f"`segment_replan_interval` must be in [1, replan_interval={self.effective_replan_interval}) "
+                    f"(the high level re-plans every replan_interval steps) or None, got {self.segment_replan_interval}."
+                )
         ddpm_high_level = self.variant in ("hdflow", "hd")
         for name in ("use_ebm_guidance", "use_manifold_projection"):
             if getattr(self, name) is None:

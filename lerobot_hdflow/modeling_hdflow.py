@@ -186,7 +186,9 @@ class HDFlowPolicy(PreTrainedPolicy):
         self._goal: Tensor | None = None
         self._plan_start: Tensor | None = None  # latent the segment starts from (B, D)
         self._segment: Tensor | None = None  # planned latents (B, H, D)
-        self._steps_done: Tensor | None = None  # actions executed since each row's last plan (B,)
+        self._subgoal: Tensor | None = None  # latent the segment leads to (B, D)
+        self._steps_done: Tensor | None = None  # actions executed since each row's last high-level plan (B,)
+        self._segment_step: Tensor | None = None  # actions executed along each row's current segment (B,)
 
     def update(self) -> None:
         """Called by lerobot-train after every optimiser step."""
@@ -438,10 +440,29 @@ class HDFlowPolicy(PreTrainedPolicy):
             b, (h, d) = self._latent.shape[0], segment.shape[1:]
             self._segment = segment.new_zeros(b, h, d)
             self._plan_start = segment.new_zeros(b, d)
+            self._subgoal = segment.new_zeros(b, d)
             self._steps_done = torch.zeros(b, dtype=torch.long, device=segment.device)
+            self._segment_step = torch.zeros_like(self._steps_done)
+        self._store_segment(rows, z_start, segment)
+        if self.high_level is not None:
+            self._subgoal[rows] = subgoals[:, 0]
+        self._steps_done[rows] = 0
+
+    def _store_segment(self, rows: Tensor, z_start: Tensor, segment: Tensor) -> None:
         self._segment[rows] = segment
         self._plan_start[rows] = z_start
-        self._steps_done[rows] = 0
+        self._segment_step[rows] = 0
+
+    def _replan_segments(self, rows: Tensor) -> None:
+        """Low level only: a new segment from the rows' current latent towards their current first subgoal."""
+        z_start = self._latent[rows]
+        self._store_segment(rows, z_start, self.low_level.sample(z_start, self._subgoal[rows]))
+
+    def _rows_to_replan_segment(self) -> Tensor:
+        interval = self.config.segment_replan_interval
+        if interval is None or self._segment is None:
+            return torch.zeros(self._latent.shape[0], dtype=torch.bool, device=self._latent.device)
+        return self._segment_step >= interval
 
     def _rows_to_replan(self) -> Tensor:
         cfg = self.config
@@ -452,9 +473,9 @@ class HDFlowPolicy(PreTrainedPolicy):
         if cfg.subgoal_reached_distance is not None:
             replan |= rms_distance(self._latent, self._segment[:, -1]) < cfg.subgoal_reached_distance
         if cfg.plan_drift_distance is not None:
-            done = self._steps_done.clamp(min=1) - 1
-            expected = torch.where((self._steps_done > 0)[:, None], self._segment[torch.arange(b), done],
-                                   self._plan_start)
+            step = self._segment_step
+            done = step.clamp(min=1) - 1
+            expected = torch.where((step > 0)[:, None], self._segment[torch.arange(b), done], self._plan_start)
             replan |= rms_distance(self._latent, expected) > cfg.plan_drift_distance
         return replan
 
@@ -485,9 +506,13 @@ class HDFlowPolicy(PreTrainedPolicy):
             replan = self._rows_to_replan()
             if bool(replan.any()):
                 self._plan(torch.nonzero(replan).squeeze(1))
-            z_now, z_next = self._idm_inputs(self._steps_done)
+            new_segment = self._rows_to_replan_segment() & ~replan
+            if bool(new_segment.any()):
+                self._replan_segments(torch.nonzero(new_segment).squeeze(1))
+            z_now, z_next = self._idm_inputs(self._segment_step)
             action = self.world_model.inverse_dynamics(z_now, z_next)
             self._steps_done += 1
+            self._segment_step += 1
             self._prev_action = action
             return action
 
@@ -504,6 +529,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
             actions = self.world_model.inverse_dynamics(previous, self._segment)
             self._steps_done[:] = self._segment.shape[1]
+            self._segment_step[:] = self._segment.shape[1]
             self._prev_action = actions[:, -1]
             return actions
 

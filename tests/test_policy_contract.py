@@ -104,6 +104,8 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"variant": "hd", "low_level_source": "held_start"}, "rectified-flow source"),
         ({"subgoal_interval": 0}, "subgoal_interval"),
         ({"replan_interval": 50}, "replan_interval"),
+        ({"segment_replan_interval": 35}, "segment_replan_interval"),
+        ({"variant": "fd", "segment_replan_interval": 5}, "no subgoals"),
         ({"projection_window": (0.7, 0.2)}, "projection_window"),
         ({"num_inference_steps": 2000}, "num_inference_steps"),
         ({"sequence_length": 1}, "sequence_length"),
@@ -234,6 +236,31 @@ def test_replans_every_subgoal_interval(point_dataset, trained, monkeypatch):
     for _ in range(2 * policy.config.subgoal_interval + 1):
         policy.select_action(obs)
     assert calls == [[0, 1]] * 3
+
+
+def test_segment_replanning_calls_the_low_level_only_and_starts_from_the_current_latent(point_dataset, trained,
+                                                                                       monkeypatch):
+    policy, pre, _, _ = trained
+    h = policy.config.subgoal_interval
+    monkeypatch.setattr(policy.config, "segment_replan_interval", 2)
+    policy.reset()
+    high, low = [], []
+    hl_sample, ll_sample = policy.high_level.sample, policy.low_level.sample
+    monkeypatch.setattr(policy.high_level, "sample", lambda *a, **k: (high.append(1), hl_sample(*a, **k))[1])
+    monkeypatch.setattr(policy.low_level, "sample",
+                        lambda z_start, z_end, **k: (low.append((z_start.clone(), z_end.clone())),
+                                                     ll_sample(z_start, z_end, **k))[1])
+    obs = pre(observation(point_dataset, batch_size=2))
+    for step in range(h + 1):
+        policy.select_action(obs)
+        if step == 2:  # the inner loop re-planned the segment: from the filtered latent, to the same subgoal
+            assert len(high) == 1 and len(low) == 2
+            torch.testing.assert_close(low[1][0], policy._latent)
+            torch.testing.assert_close(low[1][1], low[0][1])
+            assert policy._segment_step.tolist() == [1, 1]
+    # one high-level plan at steps 0 and h; segments at 0, 2, 4, ... below h, and with the new plan at h
+    assert len(high) == 2
+    assert len(low) == 2 + len(range(2, h, 2))
 
 
 def test_goal_comes_from_the_stored_task_goal(point_dataset, trained):
