@@ -174,6 +174,9 @@ class HDFlowConfig(PreTrainedConfig):
     ode_max_evals: int = 1000  # dopri5 raises beyond this many evaluations (no silent truncation)
     low_level_source: str = "gaussian"
     held_start_noise: float = 0.05
+    # The planners and the energy model work on latents standardised per dimension with the static latent
+    # dataset's statistics (latent_dataset.LatentStandardizer; the paper does not say); false: raw latents.
+    standardize_planner_latents: bool = True
     lambda_hl: float = 1.0
     lambda_ll: float = 1.0
     lambda_ebm: float = 0.1

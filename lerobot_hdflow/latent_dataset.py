@@ -32,7 +32,7 @@ import logging
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
@@ -267,6 +267,35 @@ class LatentDataset:
         t0 = torch.cat([torch.arange(int(n), device=pool.device) for n in num_starts])
         pick = torch.randperm(len(episodes), generator=generator)[:size].to(episodes.device)
         return self.plans(episodes[pick], t0[pick])[0]
+
+
+class LatentStandardizer(nn.Module):
+    """Per-dimension standardisation of latents for the planners and the energy model.
+
+    The combined latent [h_t, z_t] mixes GRU features with one-hot codes whose per-dimension spread differs
+    by orders of magnitude; a diffusion or flow model with unit-variance noise then spends its capacity on
+    the widest dimensions and leaves sample errors far larger than one step's motion in the narrow ones.
+    The planners therefore see (z - mean) / std, with the statistics of the static latent dataset (stored in
+    the checkpoint); everything outside them (filtering, IDM, replanning distances) stays in latent units.
+    Identity until `fit` is called.
+    """
+
+    def __init__(self, latent_dim: int, min_std: float = 1e-3):
+        super().__init__()
+        self.min_std = min_std
+        self.register_buffer("mean", torch.zeros(latent_dim))
+        self.register_buffer("std", torch.ones(latent_dim))
+
+    @torch.no_grad()
+    def fit(self, latents: Tensor) -> None:
+        self.mean.copy_(latents.mean(0))
+        self.std.copy_(latents.std(0).clamp(min=self.min_std))  # a code never used in the data has no spread
+
+    def forward(self, latents: Tensor) -> Tensor:
+        return (latents - self.mean) / self.std
+
+    def inverse(self, standardized: Tensor) -> Tensor:
+        return standardized * self.std + self.mean
 
 
 def training_keys(config) -> list[str]:

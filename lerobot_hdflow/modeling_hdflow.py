@@ -36,6 +36,7 @@ from .high_level_planner import HighLevelPlanner
 from .latent_dataset import (
     EpisodeFrames,
     LatentDataset,
+    LatentStandardizer,
     build_latent_dataset,
     check_no_videos,
     check_training_data,
@@ -148,6 +149,8 @@ class HDFlowPolicy(PreTrainedPolicy):
                 latent_dim, config.ebm_num_layers, config.ebm_num_heads, config.ebm_hidden_dim,
                 max_subgoals=config.plan_length,
             )
+        # The planners' coordinates (fitted at stage 2; identity before, or when switched off).
+        self.planner_latents = LatentStandardizer(latent_dim)
         self.projector = None
         if config.use_manifold_projection:
             self.projector = ManifoldProjector(config.plan_length, latent_dim, config.manifold_k,
@@ -329,8 +332,10 @@ class HDFlowPolicy(PreTrainedPolicy):
         has_goal = data.task_has_goal.tolist()
         self.config.goal_tasks = [task for task, ok in zip(tasks, has_goal, strict=False) if ok]
         self.task_goals = data.task_goals[data.task_has_goal].clone()
+        if self.config.standardize_planner_latents:  # the frozen world model gives the same fit on a resume
+            self.planner_latents.fit(data.latents)
         if self.projector is not None:
-            self.projector.set_bank(data.manifold_bank(self.config.manifold_bank_size))
+            self.projector.set_bank(self.planner_latents(data.manifold_bank(self.config.manifold_bank_size)))
         self._latent_data = data
 
     def _planner_loss(self, batch_size: int) -> tuple[Tensor, dict]:
@@ -340,10 +345,10 @@ class HDFlowPolicy(PreTrainedPolicy):
         reduces it across processes)."""
         if self._latent_data is None:
             self._enter_planner_stage()
-        cfg, data = self.config, self._latent_data
+        cfg, data, to_planner = self.config, self._latent_data, self.planner_latents
         weighted: dict[str, tuple[float, Tensor]] = {}  # term -> (lambda, value)
         diagnostics: dict[str, Tensor] = {}
-        plans = data.sample_plans(batch_size)
+        plans = {k: to_planner(v) for k, v in data.sample_plans(batch_size).items()}
         if self.high_level is None:
             # Flat diffusion: the whole dense trajectory from z_start towards the goal.
             weighted["ll_loss"] = (cfg.lambda_ll, self.low_level.loss(plans["plan"], plans["z_start"], plans["z_goal"]))
@@ -352,13 +357,13 @@ class HDFlowPolicy(PreTrainedPolicy):
             hl_loss, extras = self.high_level.loss(plans["plan"], None, plans["z_start"], plans["z_goal"],
                                                    projector=projector)
             weighted["hl_loss"] = (cfg.lambda_hl, hl_loss)
-            segments = data.sample_segments(batch_size)
+            segments = {k: to_planner(v) for k, v in data.sample_segments(batch_size).items()}
             weighted["ll_loss"] = (cfg.lambda_ll, self.low_level.loss(segments["segment"], segments["z_start"],
                                                                       segments["z_end"]))
             if "projection_loss" in extras:
                 weighted["projection_loss"] = (cfg.lambda_proj, extras["projection_loss"])
         if self.energy_model is not None:
-            failed = data.sample_plans(batch_size, successful=False)
+            failed = {k: to_planner(v) for k, v in data.sample_plans(batch_size, successful=False).items()}
             e_pos = self.energy_model(plans["plan"], None, plans["z_start"], plans["energy_goal"])
             e_neg = self.energy_model(failed["plan"], None, failed["z_start"], failed["energy_goal"])
             weighted["ebm_loss"] = (cfg.lambda_ebm, energy_contrastive_loss(e_pos, e_neg))
@@ -426,16 +431,17 @@ class HDFlowPolicy(PreTrainedPolicy):
 
     def _plan(self, rows: Tensor) -> None:
         """Replan the given rows from their current latent: subgoals, then the segment to the first one."""
-        z_start, z_goal = self._latent[rows], self._goal[rows]
+        z_start = self._latent[rows]
+        start, goal = self.planner_latents(z_start), self.planner_latents(self._goal[rows])
         if not self.planners_trained:
             self._warn_untrained_planners()
         if self.high_level is None:
-            segment = self.low_level.sample(z_start, z_goal)[:, : self.config.subgoal_interval]
+            segment = self.planner_latents.inverse(self.low_level.sample(start, goal)[:, : self.config.subgoal_interval])
         else:
             projector = self.projector if self.planners_trained else None
-            subgoals = self.high_level.sample(z_start, z_goal, energy_model=self.energy_model,
+            subgoals = self.high_level.sample(start, goal, energy_model=self.energy_model,
                                               ebm_scale=self.config.ebm_guidance_scale, projector=projector)
-            segment = self.low_level.sample(z_start, subgoals[:, 0])
+            segment = self.planner_latents.inverse(self.low_level.sample(start, subgoals[:, 0]))
         if self._segment is None:
             b, (h, d) = self._latent.shape[0], segment.shape[1:]
             self._segment = segment.new_zeros(b, h, d)
@@ -445,7 +451,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             self._segment_step = torch.zeros_like(self._steps_done)
         self._store_segment(rows, z_start, segment)
         if self.high_level is not None:
-            self._subgoal[rows] = subgoals[:, 0]
+            self._subgoal[rows] = self.planner_latents.inverse(subgoals[:, 0])
         self._steps_done[rows] = 0
 
     def _store_segment(self, rows: Tensor, z_start: Tensor, segment: Tensor) -> None:
@@ -455,8 +461,9 @@ class HDFlowPolicy(PreTrainedPolicy):
 
     def _replan_segments(self, rows: Tensor) -> None:
         """Low level only: a new segment from the rows' current latent towards their current first subgoal."""
-        z_start = self._latent[rows]
-        self._store_segment(rows, z_start, self.low_level.sample(z_start, self._subgoal[rows]))
+        z_start, to_planner = self._latent[rows], self.planner_latents
+        segment = self.low_level.sample(to_planner(z_start), to_planner(self._subgoal[rows]))
+        self._store_segment(rows, z_start, to_planner.inverse(segment))
 
     def _rows_to_replan_segment(self) -> Tensor:
         interval = self.config.segment_replan_interval

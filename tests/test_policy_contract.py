@@ -255,12 +255,34 @@ def test_segment_replanning_calls_the_low_level_only_and_starts_from_the_current
         policy.select_action(obs)
         if step == 2:  # the inner loop re-planned the segment: from the filtered latent, to the same subgoal
             assert len(high) == 1 and len(low) == 2
-            torch.testing.assert_close(low[1][0], policy._latent)
+            torch.testing.assert_close(low[1][0], policy.planner_latents(policy._latent))
             torch.testing.assert_close(low[1][1], low[0][1])
             assert policy._segment_step.tolist() == [1, 1]
     # one high-level plan at steps 0 and h; segments at 0, 2, 4, ... below h, and with the new plan at h
     assert len(high) == 2
     assert len(low) == 2 + len(range(2, h, 2))
+
+
+def test_planners_work_on_standardised_latents(point_dataset, trained, monkeypatch):
+    """Stage 2 fits the planners' per-dimension standardisation on the static latent dataset; at inference
+    the planners get standardised start and goal latents and their samples come back in latent units."""
+    policy, pre, _, _ = trained
+    data = policy._latent_data
+    torch.testing.assert_close(policy.planner_latents.mean, data.latents.mean(0))
+    torch.testing.assert_close(policy.planner_latents.std, data.latents.std(0).clamp(min=1e-3))
+    assert not torch.allclose(policy.planner_latents.std, torch.ones_like(policy.planner_latents.std))
+    seen = {}
+    ll_sample = policy.low_level.sample
+
+    def record(z_start, z_end, **kwargs):
+        seen["start"], seen["out"] = z_start.clone(), ll_sample(z_start, z_end, **kwargs)
+        return seen["out"]
+
+    monkeypatch.setattr(policy.low_level, "sample", record)
+    policy.reset()
+    policy.select_action(pre(observation(point_dataset, batch_size=2)))
+    torch.testing.assert_close(seen["start"], (policy._latent - policy.planner_latents.mean) / policy.planner_latents.std)
+    torch.testing.assert_close(policy._segment, seen["out"] * policy.planner_latents.std + policy.planner_latents.mean)
 
 
 def test_goal_comes_from_the_stored_task_goal(point_dataset, trained):
