@@ -24,8 +24,10 @@ from pathlib import Path
 # step size than the paper's 1e-4 (tuned for 50k+ steps), and an inverse dynamics model that shapes the
 # latents (lambda_idm 1.0) and learns from successful episodes only (the noise bursts of failed ones
 # make it command small random roll/pitch rotations, which the orientation target integrates into a
-# tilted gripper). Measured in benchmarks/results/idm_tracking.md. Everything else (step counts of the
-# samplers, guidance, projection, subgoal interval) stays at the paper's values.
+# tilted gripper). Measured in benchmarks/results/idm_tracking.md. kl_free_nats 5 (DreamerV3's 1 nat
+# squeezes the per-step information the posterior keeps): the TCP position decoded from the latent is
+# 0.77 cm off instead of 1.00 cm after 1000 steps (same file, reading of E and H). Everything else (step
+# counts of the samplers, guidance, projection, subgoal interval) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
     "stoch_num_vars": 16,
@@ -33,6 +35,7 @@ CPU_POLICY_FLAGS = {
     "deter_dim": 128,
     "wm_hidden_dim": 128,
     "embed_dim": 64,
+    "kl_free_nats": 5.0,
     "lambda_idm": 1.0,
     "idm_episodes": "successful",
     "idm_hidden_dim": 256,
