@@ -26,7 +26,7 @@ from pathlib import Path
 # make it command small random roll/pitch rotations, which the orientation target integrates into a
 # tilted gripper). Measured in benchmarks/results/idm_tracking.md. kl_free_nats 5 (DreamerV3's 1 nat
 # squeezes the per-step information the posterior keeps): the TCP position decoded from the latent is
-# 0.77 cm off instead of 1.00 cm after 1000 steps (same file, reading of E and H). Everything else (step
+# 0.77 cm off instead of 1.00 cm after 1000 steps (benchmarks/results/latent_precision.md). Everything else (step
 # counts of the samplers, guidance, projection, subgoal interval) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
