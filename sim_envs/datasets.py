@@ -120,7 +120,6 @@ def existing_recording(plan: Plan, cell: Cell) -> dict | None:
 
 def record_cell(plan: Plan, cell: Cell, num_workers: int, command: str) -> tuple[dict, float]:
     """Record one cell (in a worker process); returns (the recorder's summary, wall seconds)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     start = time.perf_counter()
     summary = record(plan.settings(cell), plan.successes, plan.failures, plan.path(cell), plan.repo_id(cell),
                      seed=plan.seed, num_workers=num_workers, progress=False, command=command)
@@ -266,6 +265,8 @@ def main(argv: list[str] | None = None) -> dict | None:
     todo.sort(key=lambda c: (-TASKS[c.task].max_episode_steps, -("low", "med", "high").index(c.level)))
     print(f"Recording {len(todo)} cell(s) into {plan.root}, {args.jobs} at a time, {workers} worker(s) each "
           f"({plan.successes} successful + {plan.failures} failed episodes per cell).", flush=True)
+    # The cell processes (spawned: they read it before importing torch) already fill the cores.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         started = {}
         pending = {}
