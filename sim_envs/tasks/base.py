@@ -11,6 +11,7 @@ wall fixture (`fixture_mjcf`) and, for wide round parts standing on the table, `
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -127,12 +128,25 @@ class AssemblyTask(ABC):
         """Run the task's mechanisms after each control step's physics (e.g. thread engagement)."""
 
     @abstractmethod
+    def phase_checks(self) -> tuple[Callable[[], bool], ...]:
+        """One check per phase, in `phase_names` order: is that phase achieved in the current state?"""
+
     def phase_done(self, phase: int) -> bool:
         """Whether phase `phase` (0-based) is achieved in the current state; called in order by the env."""
+        checks = self.phase_checks()
+        if not 0 <= phase < len(checks):
+            raise IndexError(f"{self.name} has {len(self.phase_names)} phases, got phase index {phase}")
+        return bool(checks[phase]())
 
     @abstractmethod
     def assembled_parts(self) -> dict[str, bool]:
         """Per part: is it within pose tolerance of its assembled pose?"""
+
+    @staticmethod
+    def draw_yaws(rng: np.random.Generator, randomness: str, n: int) -> np.ndarray:
+        """`n` part headings: 0 at low, uniform within +-45 deg at med, any at high."""
+        yaw_range = 0.0 if randomness == "low" else (np.pi / 4 if randomness == "med" else np.pi)
+        return rng.uniform(-yaw_range, yaw_range, n) if yaw_range else np.zeros(n)
 
     def place_part(self, name: str, pos, yaw: float = 0.0) -> None:
         i = self.part_names.index(name)

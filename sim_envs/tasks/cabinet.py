@@ -575,9 +575,9 @@ class CabinetTask(AssemblyTask):
             bottom = self._lowest_z(self.door_bodies[part], DOOR_HALF)
         return self.pads_hold(self.part_geoms[part], bottom - self.stand_top_z(part))
 
-    def phase_done(self, phase: int) -> bool:
+    def phase_checks(self):
         left, right = self.door_names
-        checks = (
+        return (
             self.body_in_corner_lying,
             lambda: self.held(left),
             lambda: self.rails[left].engaged,
@@ -590,6 +590,3 @@ class CabinetTask(AssemblyTask):
             lambda: self.thread.engaged,
             self.top_assembled,
         )
-        if not 0 <= phase < len(checks):
-            raise IndexError(f"cabinet has {len(self.phase_names)} phases, got phase index {phase}")
-        return bool(checks[phase]())

@@ -237,8 +237,7 @@ class LampTask(AssemblyTask):
 
     def reset(self, rng, randomness) -> None:
         base, bulb, hood = self.sample_layout(rng, randomness)
-        yaw_range = 0.0 if randomness == "low" else (np.pi / 4 if randomness == "med" else np.pi)
-        yaws = rng.uniform(-yaw_range, yaw_range, 3) if yaw_range else np.zeros(3)
+        yaws = self.draw_yaws(rng, randomness, 3)
         self.place_part("lamp_base", [base[0], base[1], FOOT_HALF_HEIGHT], float(yaws[0]))
         self.place_part("lamp_bulb", [bulb[0], bulb[1], SCREW_HALF_LENGTH + 1e-4], float(yaws[1]))
         self.place_part("lamp_hood", [hood[0], hood[1], SHADE_HALF_HEIGHT + 1e-4], float(yaws[2]))
@@ -299,8 +298,8 @@ class LampTask(AssemblyTask):
     def released(self) -> bool:
         return self.hand_clear(self.bulb_geoms | self.hood_geoms, 2 * KNOB_RADIUS + 0.005)
 
-    def phase_done(self, phase: int) -> bool:
-        checks = (
+    def phase_checks(self):
+        return (
             self.base_assembled,
             self.bulb_grasped,
             lambda: self.thread.engaged,
@@ -309,6 +308,3 @@ class LampTask(AssemblyTask):
             self.hood_assembled,
             lambda: all(self.assembled_parts().values()) and self.released(),
         )
-        if not 0 <= phase < len(checks):
-            raise IndexError(f"lamp has {len(self.phase_names)} phases, got phase index {phase}")
-        return bool(checks[phase]())

@@ -221,15 +221,11 @@ class OneLegTask(AssemblyTask):
         bottom_z = d.xpos[self.leg_body][2] - LEG_HALF_LENGTH * abs(body_axis(d, self.leg_body)[2])
         return self.pads_hold(self.leg_geoms, float(bottom_z))
 
-    def phase_done(self, phase: int) -> bool:
-        if phase == 0:
-            return self.tabletop_assembled()
-        if phase == 1:
-            return self.leg_grasped()
-        if phase == 2:
-            return self.engaged_thread is not None
-        if phase == 3:
-            return self.leg_assembled()
-        if phase == 4:
-            return all(self.assembled_parts().values()) and self.hand_clear(self.leg_geoms, 2 * LEG_RADIUS + 0.005)
-        raise IndexError(f"one_leg has {len(self.phase_names)} phases, got phase index {phase}")
+    def phase_checks(self):
+        return (
+            self.tabletop_assembled,
+            self.leg_grasped,
+            lambda: self.engaged_thread is not None,
+            self.leg_assembled,
+            lambda: all(self.assembled_parts().values()) and self.hand_clear(self.leg_geoms, 2 * LEG_RADIUS + 0.005),
+        )

@@ -259,8 +259,7 @@ class RoundTableTask(AssemblyTask):
 
     def reset(self, rng, randomness) -> None:
         top, leg, base = self.sample_layout(rng, randomness)
-        yaw_range = 0.0 if randomness == "low" else (np.pi / 4 if randomness == "med" else np.pi)
-        yaws = rng.uniform(-yaw_range, yaw_range, 3) if yaw_range else np.zeros(3)
+        yaws = self.draw_yaws(rng, randomness, 3)
         self.place_part("round_table_top", [top[0], top[1], TOP_HALF_THICKNESS], float(yaws[0]))
         self.place_part("round_table_leg", [leg[0], leg[1], LEG_HALF_LENGTH + 1e-4], float(yaws[1]))
         self.place_part("round_table_base", [base[0], base[1], FOOT_THICKNESS + 1e-4], float(yaws[2]))
@@ -332,8 +331,8 @@ class RoundTableTask(AssemblyTask):
     def released(self) -> bool:
         return self.hand_clear(self.leg_geoms | self.base_geoms, 2 * HUB_RADIUS + 0.005)
 
-    def phase_done(self, phase: int) -> bool:
-        checks = (
+    def phase_checks(self):
+        return (
             self.tabletop_assembled,
             self.leg_grasped,
             lambda: self.leg_thread.engaged,
@@ -343,6 +342,3 @@ class RoundTableTask(AssemblyTask):
             self.base_assembled,
             lambda: all(self.assembled_parts().values()) and self.released(),
         )
-        if not 0 <= phase < len(checks):
-            raise IndexError(f"round_table has {len(self.phase_names)} phases, got phase index {phase}")
-        return bool(checks[phase]())
