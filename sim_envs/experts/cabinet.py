@@ -91,6 +91,19 @@ def _support(rot: np.ndarray, direction, centre: np.ndarray, half: np.ndarray) -
     return float(centre @ local + np.abs(local) @ half)
 
 
+def retreat_up(skill: Skill, gripper: float, speed: float, min_steps: int = 0) -> Goal:
+    """A skill's last stage: straight up to Z_SAFE from where it began, at the entry heading; then on to
+    `skill.then` once there (and at least `min_steps` steps in)."""
+    ex = skill.ex
+    if ex.t == 1:
+        skill.retreat_from = ex.env.tcp_target
+    x, y, _ = skill.retreat_from[0]
+    g = Goal(np.array([x, y, Z_SAFE]), ex.entry[1], gripper, speed)
+    if ex.target_reached(g, tol=0.01) and ex.t > min_steps:
+        ex.go(_resolve(skill.then))
+    return g
+
+
 class SlideHome(Skill):
     """Slide an engaged door down its vertical rail: lower it while holding (until the fingertips near
     the entrance face), let go (it slides on under its weight), and if it has not latched press its
@@ -137,14 +150,7 @@ class SlideHome(Skill):
         return g
 
     def retreat(self) -> Goal:
-        ex = self.ex
-        if ex.t == 1:
-            self.retreat_from = ex.env.tcp_target
-        x, y, _ = self.retreat_from[0]
-        g = Goal(np.array([x, y, Z_SAFE]), ex.entry[1], OPEN, 0.02)
-        if ex.target_reached(g, tol=0.01):
-            ex.go(_resolve(self.then))
-        return g
+        return retreat_up(self, OPEN, 0.02)
 
 
 def _rotate_about(point: np.ndarray, origin: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
@@ -202,14 +208,7 @@ class Tip(Skill):
         return g
 
     def retreat(self) -> Goal:
-        ex = self.ex
-        if ex.t == 1:
-            self.retreat_from = ex.env.tcp_target
-        x, y, _ = self.retreat_from[0]
-        g = Goal(np.array([x, y, Z_SAFE]), ex.entry[1], CLOSE, 0.025)
-        if ex.target_reached(g, tol=0.01) and ex.t > 8:  # and the body has landed
-            ex.go(_resolve(self.then))
-        return g
+        return retreat_up(self, CLOSE, 0.025, min_steps=8)  # a tipped body needs a few steps to land
 
 
 class CabinetExpert(Expert):
