@@ -28,10 +28,12 @@ import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from sim_envs.experts.base import Perturbation
 from sim_envs.lerobot_env_config import (
     ACTION_NAMES,
     POSE_NAMES,
@@ -134,12 +136,13 @@ def _lerobot_observation(obs: dict) -> dict[str, np.ndarray]:
     return {lerobot_key(k): np.array(v, copy=True) for k, v in flat_observation(obs).items()}
 
 
-def rollout_expert(env, env_seed: int, failure_mode: str | None, expert_seed: int, record: bool) -> Rollout:
+def rollout_expert(env, env_seed: int, failure_mode: str | None, expert_seed: int, record: bool,
+                   perturbation: Perturbation | None = None) -> Rollout:
     """Run the scripted expert for one episode until the env terminates or truncates it."""
     from sim_envs.experts import make_expert
 
     obs, info = env.reset(seed=env_seed)
-    expert = make_expert(env, failure_mode=failure_mode, seed=expert_seed)
+    expert = make_expert(env, failure_mode=failure_mode, seed=expert_seed, perturbation=perturbation)
     expert.reset()
     task = env.unwrapped.task_description
     columns: dict[str, list] = {}
@@ -188,9 +191,10 @@ def _init_worker(settings: EnvSettings) -> None:
     _worker_env = settings.make()
 
 
-def run_attempt(attempt: Attempt, record: bool = True) -> tuple[Attempt, Rollout]:
+def run_attempt(attempt: Attempt, record: bool = True, perturbation: Perturbation | None = None) -> tuple[Attempt, Rollout]:
     """Run one attempt in this process's env (see :func:`run_in_workers`)."""
-    rollout = rollout_expert(_worker_env, attempt.env_seed, attempt.failure_mode, attempt.expert_seed, record)
+    rollout = rollout_expert(_worker_env, attempt.env_seed, attempt.failure_mode, attempt.expert_seed, record,
+                             perturbation)
     return attempt, rollout
 
 
@@ -317,8 +321,13 @@ def record(
     max_attempts: int | None = None,
     progress: bool = True,
     command: str | None = None,
+    perturbation: Perturbation | None = None,
 ) -> dict:
-    """Record the dataset and return the recording summary (also saved as ``meta/sim_envs_recording.json``)."""
+    """Record the dataset and return the recording summary (also saved as ``meta/sim_envs_recording.json``).
+
+    ``perturbation``: the demonstrator's hand is pushed at random during coarse motions and corrects
+    itself (see :class:`sim_envs.experts.base.Perturbation`); None records the plain script.
+    """
     if successes < 0 or failures < 0 or successes + failures == 0:
         raise ValueError(f"Need --successes >= 0 and --failures >= 0, not both 0 (got {successes}, {failures}).")
     import datasets
@@ -342,7 +351,7 @@ def record(
 
     datasets.disable_progress_bars()  # one "Map" bar per saved episode would drown ours
     scheduler = AttemptScheduler(seed, FAILURE_MODES)
-    map_fn, close_fn = run_in_workers(settings, run_attempt, num_workers)
+    map_fn, close_fn = run_in_workers(settings, partial(run_attempt, perturbation=perturbation), num_workers)
     kept = {True: 0, False: 0}
     quota = {True: successes, False: failures}
     episodes, discarded = [], []
@@ -380,6 +389,7 @@ def record(
             "command": command,
             "settings": asdict(settings),
             "seed": seed,
+            "perturbation": asdict(perturbation) if perturbation is not None else None,
             "repo_id": repo_id,
             "successes": successes,
             "failures": failures,
@@ -416,6 +426,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episode limit (default: the task's own limit)")
     p.add_argument("--max-attempts", type=int, default=None,
                    help="give up after this many attempts (default: max(100, 10 x episodes))")
+    p.add_argument("--perturbation-probability", type=float, default=0.0,
+                   help="chance per step of a coarse motion that the demonstrator's hand is pushed off its path "
+                        "and corrects itself (0: the plain script); widens the states a learner sees")
+    p.add_argument("--perturbation-position-std", type=float, default=Perturbation.position_std,
+                   help="std of a push on the position action (1.0 = 2 cm)")
+    p.add_argument("--perturbation-rotation-std", type=float, default=Perturbation.rotation_std,
+                   help="std of a push's rotation, rad per axis")
     return p
 
 
@@ -429,9 +446,14 @@ def main(argv: list[str] | None = None) -> None:
     settings = EnvSettings(args.task, args.randomness, args.obs_type, args.image_size, args.use_depth,
                            args.max_episode_steps)
     try:
+        perturbation = None
+        if args.perturbation_probability > 0:
+            perturbation = Perturbation(args.perturbation_probability, args.perturbation_position_std,
+                                        args.perturbation_rotation_std)
         summary = record(settings, args.successes, args.failures, args.root, args.repo_id, seed=args.seed,
                          num_workers=args.num_workers, overwrite=args.overwrite, max_attempts=args.max_attempts,
-                         command=shlex.join(["python", "-m", "sim_envs.record", *(argv or sys.argv[1:])]))
+                         command=shlex.join(["python", "-m", "sim_envs.record", *(argv or sys.argv[1:])]),
+                         perturbation=perturbation)
     except (FileExistsError, ValueError) as err:
         parser.error(str(err))
     except RuntimeError as err:  # quotas not filled within --max-attempts

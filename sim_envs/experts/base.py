@@ -20,6 +20,8 @@ phase order, wiring each skill's `then` to the next one's first state, and start
 Pieces several scripts share: `add_corner_pushes` (a round part into the fixture corner, re-checked),
 `draw_fault_offsets` (where a missed grasp or a misaligned placement lands) and `grasp_point_below`.
 The special state "stopped" holds the hand still (early_stop, a skipped phase at the end).
+A `Perturbation` (off by default) pushes the hand at random during a skill's coarse stages
+(`perturbable_stages`), which the closed-loop script then corrects.
 
 An expert is a closed-loop finite-state machine over the env's privileged state (part poses, the
 controller's TCP target). Each stage returns a TCP goal (position, heading about world z, gripper);
@@ -77,15 +79,50 @@ def _level(rel: np.ndarray) -> bool:
     return abs(rel[1]) < 1e-9 and abs(rel[2]) < 1e-9
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """Random pushes of the demonstrator's hand during coarse motions, corrected by the script afterwards.
+
+    A plain scripted expert never leaves its own path, so a learner trained on it has never seen the way
+    back from a state a few millimetres or a degree off it (the DART argument). With `probability` per
+    step of a skill's `perturbable_stages`, the position action gets N(0, position_std) per axis
+    (1.0 = 2 cm) and the rotation a random rotation vector with N(0, rotation_std) rad per axis; contact-
+    critical stages (insertion, screwing, release, grasp closure) are never perturbed. The recorded
+    action is the perturbed one: what the robot executed.
+    """
+
+    probability: float = 0.3
+    position_std: float = 0.3
+    rotation_std: float = 0.05
+
+    def __post_init__(self):
+        if not 0.0 <= self.probability <= 1.0:
+            raise ValueError(f"perturbation probability must be in [0, 1], got {self.probability}")
+        if self.position_std < 0 or self.rotation_std < 0:
+            raise ValueError(f"perturbation stds must be >= 0, got {self.position_std}, {self.rotation_std}")
+
+    def apply(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if rng.random() >= self.probability:
+            return action
+        out = action.copy()
+        out[:3] = np.clip(out[:3] + rng.normal(0.0, self.position_std, 3), -1.0, 1.0)
+        out[3:7] = quat_mul(rotvec_to_quat(rng.normal(0.0, self.rotation_std, 3)), out[3:7] / np.linalg.norm(out[3:7]))
+        return out
+
+
 class Expert:
     """Base class: subclasses implement `_reset_script()`, which registers skills and calls `go`."""
 
-    def __init__(self, env, failure_mode: str | None = None, seed: int | None = None):
+    def __init__(self, env, failure_mode: str | None = None, seed: int | None = None,
+                 perturbation: Perturbation | None = None):
         if failure_mode is not None and failure_mode not in FAILURE_MODES:
             raise ValueError(f"Unknown failure_mode {failure_mode!r}; valid: None or one of {FAILURE_MODES}")
         self.env = env.unwrapped
         self.failure_mode = failure_mode
         self.rng = np.random.default_rng(seed)
+        # A stream of its own: perturbing leaves the failure-mode draws (and so the script) unchanged.
+        self.perturbation = perturbation
+        self._perturbation_rng = np.random.default_rng(None if seed is None else [seed, 1])
         self.steps = 0
 
     def reset(self) -> None:
@@ -127,7 +164,15 @@ class Expert:
         if self._noise_left > 0:
             self._noise_left -= 1
             action = np.clip(action + self.rng.normal(0.0, 0.8, 8), -1.0, 1.0)
+        elif self.perturbation is not None and self.in_perturbable_stage():
+            action = self.perturbation.apply(action, self._perturbation_rng)
         return action.astype(np.float32)
+
+    def in_perturbable_stage(self) -> bool:
+        if self.state == "stopped":
+            return False
+        skill, stage = self._states[self.state]
+        return stage in skill.perturbable_stages
 
     def _goal(self) -> Goal:
         if self.noise_step is not None and self.steps == self.noise_step:
@@ -269,6 +314,7 @@ class Skill:
     """A phase type of an expert's script: `stages` are methods returning the stage's Goal."""
 
     stages: ClassVar[tuple[str, ...]]
+    perturbable_stages: ClassVar[tuple[str, ...]] = ()  # coarse motions a `Perturbation` may push
 
     def __init__(self, expert: Expert, name: str):
         self.ex, self.name = expert, name
@@ -288,6 +334,7 @@ class Push(Skill):
     """
 
     stages = ("above", "down", "push", "retreat")
+    perturbable_stages = stages
 
     def __init__(self, expert, name, *, part_xy: Callable[[], np.ndarray], reach: Callable[[], float],
                  direction, heading: float, goal_xy, then: Next, z_safe: float, standoff: float = 0.02,
@@ -349,6 +396,7 @@ class Grasp(Skill):
     (without a failure mode) if not `held()`."""
 
     stages = ("above", "down", "close", "lift")
+    perturbable_stages = ("above", "down", "lift")
 
     def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
                  lift_z: float, then: Next, z_safe: float, max_tries: int, heading: Heading = 0.0):
@@ -395,6 +443,7 @@ class Carry(Skill):
     """
 
     stages = ("carry", "lower")
+    perturbable_stages = ("carry",)
 
     def __init__(self, expert, name, *, point: Callable[[], np.ndarray], held: Callable[[], bool],
                  target_xy: Callable[[], np.ndarray], lower_z: Callable[[], float], then: Next,
