@@ -76,6 +76,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--randomness", default="low", choices=("low", "med", "high"))
     p.add_argument("--successes", type=int, default=40, help="successful demonstrations to record")
     p.add_argument("--failures", type=int, default=20, help="failed demonstrations to record")
+    p.add_argument("--perturbation", type=float, default=0.3,
+                   help="chance per step of a coarse motion that the recorded demonstrator's hand is pushed off its "
+                        "path and corrects itself (sim_envs.record --perturbation-probability; 0: the plain script)")
     p.add_argument("--steps", type=int, default=2000, help="lerobot-train steps (both stages)")
     p.add_argument("--world-model-fraction", type=float, default=0.5, help="share of --steps for stage 1")
     p.add_argument("--batch-size", type=int, default=32)
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     timings: dict[str, float] = {}
     repo_id = f"local/{args.task}_{args.randomness}_demo"
-    data_root = args.out / "data" / f"{args.task}_{args.randomness}_s{args.successes}_f{args.failures}"
+    data_root = args.out / "data" / f"{args.task}_{args.randomness}_s{args.successes}_f{args.failures}_p{args.perturbation:g}"
     run_dir = args.out / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
     episode_limit = ["--max-episode-steps", str(args.max_episode_steps)] if args.max_episode_steps else []
 
@@ -107,7 +110,7 @@ def main(argv: list[str] | None = None) -> dict:
             [sys.executable, "-m", "sim_envs.record", "--task", args.task, "--randomness", args.randomness,
              "--obs-type", "state", "--successes", str(args.successes), "--failures", str(args.failures),
              "--root", str(data_root), "--repo-id", repo_id, "--seed", str(args.seed),
-             "--num-workers", str(args.workers), *episode_limit],
+             "--num-workers", str(args.workers), "--perturbation-probability", str(args.perturbation), *episode_limit],
             timings, env,
         )
 
