@@ -98,10 +98,10 @@ def test_demo_driver_reuses_a_recorded_dataset_trains_evaluates_and_summarises(r
     looks for an earlier recording (so it is reused, not re-recorded)."""
     out = tmp_path / "demo"
     (out / "data").mkdir(parents=True)
-    (out / "data" / "one_leg_low_s2_f1").symlink_to(recorded)
+    (out / "data" / "one_leg_low_s2_f1_p0").symlink_to(recorded)  # the mini dataset is the plain script's
     samplers = [f"--policy-flag={flag.removeprefix('--policy.')}" for flag in FAST_SAMPLERS]
     output = run([sys.executable, "-m", "lerobot_hdflow.demo", "--out", str(out), "--successes", "2",
-                  "--failures", "1", "--steps", "4", "--batch-size", "4", "--eval-episodes", "2",
+                  "--failures", "1", "--perturbation", "0", "--steps", "4", "--batch-size", "4", "--eval-episodes", "2",
                   "--eval-episode-length", "10", "--workers", "1", *samplers])
     assert "Reusing the dataset recorded earlier" in output, output[-3000:]
     assert re.search(r"HDFlow on one_leg \(low\): \d+\.\d% success over 2 episodes, \d+\.\d\d phases", output)
