@@ -21,10 +21,11 @@ import torch
 from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot_hdflow.configuration_hdflow import HDFlowConfig
 from sim_envs.env import FrankaAssemblyEnv
 
 MD_PATH = RESULTS_DIR / "coverage_probe.md"
-STD_FLOOR = 0.01  # HDFlowConfig.state_std_floor's default
+STD_FLOOR = HDFlowConfig.state_std_floor  # the policy's default deviation floor
 
 
 def successful_frames(root: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -447,7 +447,7 @@ def main(argv: list[str] | None = None) -> None:
                            args.max_episode_steps)
     try:
         perturbation = None
-        if args.perturbation_probability > 0:
+        if args.perturbation_probability != 0:  # a negative value reaches Perturbation's own error
             perturbation = Perturbation(args.perturbation_probability, args.perturbation_position_std,
                                         args.perturbation_rotation_std)
         summary = record(settings, args.successes, args.failures, args.root, args.repo_id, seed=args.seed,

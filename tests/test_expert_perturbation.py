@@ -78,3 +78,11 @@ def test_recorder_stores_executed_actions_and_settings(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*common, "--root", str(tmp_path / "bad"), "--perturbation-probability", "2"])
     assert "perturbation probability must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_recorder_rejects_a_negative_probability(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--task", "one_leg", "--randomness", "low", "--obs-type", "state", "--successes", "0", "--failures", "1",
+              "--repo-id", "local/test", "--root", str(tmp_path / "ds"), "--perturbation-probability", "-0.1"])
+    assert "perturbation probability must be in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
