@@ -8,7 +8,9 @@ frames t0 and compares, decoded to the TCP position (cm) and in the planners' st
 - low level: the rectified-flow segment from z_t0 to the demonstration's own z_{t0+H} against the latents
   between them; baseline: the straight line in latent space between the two ends;
 - inverse dynamics: the actions the IDM reads off the planned segment, and off the true latents, against
-  the recorded actions (RMSE of the position part, in action units).
+  the recorded actions (RMSE of the position part, in the env's action units: 1 = 2 cm; angle between the commanded
+  and the recorded rotation, in rad: the orientation target integrates every step's error), along the
+  segment and for its first action.
 
 A planner that is not better than its baseline has not learned the demonstrations' motion yet; the MPC
 loop cannot do better than its plans. Appends one section to benchmarks/results/planner_fit.md.
@@ -26,11 +28,12 @@ from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
-from lerobot_hdflow.processor_hdflow import normalization_stats
+from lerobot_hdflow.processor_hdflow import make_hdflow_pre_post_processors, normalization_stats
 
 MD_PATH = RESULTS_DIR / "planner_fit.md"
 TCP = slice(0, 3)  # observation.state[:3]: the TCP position
 ACTION_POSITION = slice(0, 3)  # action[:3]: the TCP's position step
+ACTION_ROTATION = slice(3, 7)  # action[3:7]: the TCP's delta quaternion (w x y z), normalised by the env
 
 
 def successful_episodes(policy, meta) -> list[dict[str, Tensor]]:
@@ -59,8 +62,15 @@ def rms(x: Tensor) -> Tensor:
     return x.pow(2).mean(dim=-1).sqrt()
 
 
+def rotation_error_rad(actions: Tensor, recorded: Tensor) -> Tensor:
+    """Angle between the rotations two raw actions command (the env normalises their delta quaternions)."""
+    q, r = (torch.nn.functional.normalize(a[..., ACTION_ROTATION], dim=-1) for a in (actions, recorded))
+    return 2 * (q * r).sum(dim=-1).abs().clamp(max=1.0).acos()
+
+
 @torch.no_grad()
-def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: int, seed: int) -> dict:
+def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: int, seed: int,
+               unnormalize_action) -> dict:
     cfg, to_planner = policy.config, policy.planner_latents
     h, stride, k = cfg.subgoal_interval, cfg.plan_stride, cfg.plan_length
     generator = torch.Generator().manual_seed(seed)
@@ -85,8 +95,8 @@ def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: 
 
     def report(name: str, planned: Tensor, true_latents: Tensor, true_tcp: Tensor) -> None:
         out[name] = {
-            "tcp_cm": 100 * (decoded_tcp(policy, planned, std, mean) - true_tcp).norm(dim=-1),
-            "latent_rms": rms(to_planner(planned) - to_planner(true_latents)),
+            "TCP error (cm)": 100 * (decoded_tcp(policy, planned, std, mean) - true_tcp).norm(dim=-1),
+            "latent RMS error (standardised units)": rms(to_planner(planned) - to_planner(true_latents)),
         }
 
     if policy.high_level is not None:
@@ -100,9 +110,14 @@ def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: 
     u = torch.arange(1, h + 1, dtype=z0.dtype)[None, :, None] / h
     report("low level baseline: straight line", z0[:, None] + u * (seg_true[:, -1:] - z0[:, None]), seg_true, seg_tcp)
     idm = policy.world_model.inverse_dynamics
+    recorded = unnormalize_action(seg_act)
     for name, latents in (("IDM on the planned segment", segment), ("IDM on the true latents", seg_true)):
-        actions = idm(torch.cat([z0[:, None], latents[:, :-1]], dim=1), latents)
-        out[name] = {"position action rmse": rms(actions[..., ACTION_POSITION] - seg_act[..., ACTION_POSITION])}
+        actions = unnormalize_action(idm(torch.cat([z0[:, None], latents[:, :-1]], dim=1), latents))
+        error = rms(actions[..., ACTION_POSITION] - recorded[..., ACTION_POSITION])
+        rotation = rotation_error_rad(actions, recorded)
+        # The first action is the one the MPC loop executes right after planning from z_t0.
+        out[name] = {"position action rmse": error, "first action's position rmse": error[:, 0],
+                     "rotation error (rad per step)": rotation, "first action's rotation error (rad)": rotation[:, 0]}
     return out
 
 
@@ -121,7 +136,8 @@ def main() -> None:
     meta = LeRobotDatasetMetadata("local/planner_fit", root=args.dataset_root)
     with torch.no_grad():
         episodes, std, mean = successful_episodes(policy, meta)
-    errors = fit_errors(policy, episodes, std, mean, args.starts, args.seed)
+    _, postprocessor = make_hdflow_pre_post_processors(policy.config, meta.stats)
+    errors = fit_errors(policy, episodes, std, mean, args.starts, args.seed, postprocessor)
     lines = [header(f"Planner fit: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; dataset: `{args.dataset_root}`; {args.starts} start frames "
              f"(seed {args.seed}) of {len(episodes)} successful episodes; H={policy.config.subgoal_interval}, "
