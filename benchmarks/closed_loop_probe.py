@@ -1,0 +1,94 @@
+"""What a trained HDFlow checkpoint does in closed loop, a few seeds at a time and cheaper than lerobot-eval.
+
+Runs the policy's own MPC loop (`select_action`, as lerobot-eval does) on env seeds 10000.. and reports
+per episode: phases completed, success, how far the hand has tilted from upright (the swing of its
+orientation away from the vertical axis) and turned about it (yaw) at a few times, and how far the first
+part has moved from where it started. A hand that tilts or spins leaves the demonstrations' states, where
+plans and IDM readings are no longer trained (benchmarks/results/planner_fit.md): these columns show when.
+Appends one section to benchmarks/results/closed_loop_probe.md.
+
+Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/last/pretrained_model
+           [--seeds 3] [--task one_leg] [--randomness low] [--max-steps N] [--label text]
+"""
+
+import argparse
+import math
+
+import numpy as np
+import torch
+from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
+from sim_envs.env import FrankaAssemblyEnv
+
+MD_PATH = RESULTS_DIR / "closed_loop_probe.md"
+REPORT_TIMES = (25, 50, 100, 200, 400)
+
+
+def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
+    """Swing (tilt away from the vertical) and twist (yaw) of a unit quaternion w, x, y, z, in degrees."""
+    w, x, y, z = quat
+    tilt = 2 * math.acos(min(1.0, math.sqrt(w * w + z * z)))
+    yaw = 2 * math.atan2(z, w) if w * w + z * z > 1e-12 else 0.0
+    yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+    return math.degrees(tilt), math.degrees(yaw)
+
+
+@torch.no_grad()
+def run_episode(policy, pre, post, env, seed: int, max_steps: int) -> dict:
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    torch.manual_seed(seed)
+    part_start = obs["environment_state"][:3].copy()
+    rows, info, tilts = {}, {}, []
+    for step in range(1, max_steps + 1):
+        batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
+                     "observation.environment_state": torch.as_tensor(obs["environment_state"],
+                                                                      dtype=torch.float32)[None],
+                     "task": [env.task_description]})
+        action = post(policy.select_action(batch))[0].numpy()
+        obs, _, terminated, truncated, info = env.step(action)
+        tilt, yaw = tilt_and_yaw_deg(obs["agent_pos"][3:7])
+        tilts.append(tilt)
+        if step in REPORT_TIMES:
+            rows[step] = (round(tilt), round(yaw))
+        if terminated or truncated:
+            break
+    moved = 100 * float(np.linalg.norm(obs["environment_state"][:3] - part_start))
+    return {"seed": seed, "steps": step, "phases": int(info.get("phases_completed", 0)),
+            "success": bool(info.get("is_success", False)), "max_tilt_deg": round(max(tilts)),
+            "tilt_yaw_deg": rows, "part_moved_cm": round(moved, 1)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--task", default="one_leg")
+    p.add_argument("--randomness", default="low")
+    p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
+    p.add_argument("--max-steps", type=int, default=None, help="default: the task's episode limit")
+    p.add_argument("--label", default="")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
+    env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
+    max_steps = args.max_steps or env.assembly.max_episode_steps
+    episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
+    lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
+             f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps\n\n",
+             "| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
+             "| --- | --- | --- | --- | --- | --- |\n"]
+    for e in episodes:
+        at = ", ".join(f"{t}: {tilt}/{yaw}" for t, (tilt, yaw) in e["tilt_yaw_deg"].items())
+        lines.append(f"| {e['seed']} | {e['phases']} | {e['success']} | {e['max_tilt_deg']} | {at} | "
+                     f"{e['part_moved_cm']} |\n")
+    text = "".join(lines) + "\n"
+    print(text)
+    with MD_PATH.open("a") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()
