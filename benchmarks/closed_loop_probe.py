@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 import torch
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
@@ -28,7 +28,7 @@ REPORT_TIMES = (25, 50, 100, 200, 400)
 
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
     """Swing (tilt away from the vertical) and twist (yaw) of a unit quaternion w, x, y, z, in degrees."""
-    w, x, y, z = quat
+    w, _, _, z = quat
     tilt = 2 * math.acos(min(1.0, math.sqrt(w * w + z * z)))
     yaw = 2 * math.atan2(z, w) if w * w + z * z > 1e-12 else 0.0
     yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
@@ -78,16 +78,13 @@ def main() -> None:
     episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps\n\n",
-             "| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
-             "| --- | --- | --- | --- | --- | --- |\n"]
+             ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
+              "| --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:
         at = ", ".join(f"{t}: {tilt}/{yaw}" for t, (tilt, yaw) in e["tilt_yaw_deg"].items())
         lines.append(f"| {e['seed']} | {e['phases']} | {e['success']} | {e['max_tilt_deg']} | {at} | "
                      f"{e['part_moved_cm']} |\n")
-    text = "".join(lines) + "\n"
-    print(text)
-    with MD_PATH.open("a") as f:
-        f.write(text)
+    append_result(MD_PATH, "".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
@@ -88,10 +88,7 @@ def main() -> None:
         how = f"perturbation {recording.get('perturbation')}"
         lines.append(f"| `{root}` | {how} | {len(inputs)} | {loss:.4f} | {phases} | {np.mean(phases):.2f} |\n")
         print(lines[-1], end="", flush=True)
-    text = "".join(lines) + "\n"
-    with MD_PATH.open("a") as f:
-        f.write(text)
-    print(text)
+    append_result(MD_PATH, "".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ import json
 
 import numpy as np
 import torch
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_pre_post_processors
@@ -139,10 +139,7 @@ def main() -> None:
         row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps)
         print(json.dumps(row), flush=True)
         result["tracking"].append(row)
-    text = markdown(result, info)
-    print(text)
-    with MD_PATH.open("a") as f:
-        f.write(text)
+    append_result(MD_PATH, markdown(result, info))
 
 
 if __name__ == "__main__":

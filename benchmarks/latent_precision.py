@@ -14,7 +14,7 @@ import argparse
 
 import torch
 from torch import Tensor
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, training_keys
@@ -60,10 +60,7 @@ def main() -> None:
              "| decoded from the filtered latent | median error (cm) | 90th percentile (cm) |\n| --- | --- | --- |\n"]
     for name, values in errors.items():
         lines.append(f"| {name} | {values.median():.2f} | {values.quantile(0.9):.2f} |\n")
-    text = "".join(lines) + "\n"
-    print(text)
-    with MD_PATH.open("a") as f:
-        f.write(text)
+    append_result(MD_PATH, "".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import argparse
 
 import torch
 from torch import Tensor
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
@@ -139,17 +139,14 @@ def main() -> None:
     _, postprocessor = make_hdflow_pre_post_processors(policy.config, meta.stats)
     errors = fit_errors(policy, episodes, std, mean, args.starts, args.seed, postprocessor)
     lines = [header(f"Planner fit: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
-             f"- checkpoint: `{args.checkpoint}`; dataset: `{args.dataset_root}`; {args.starts} start frames "
-             f"(seed {args.seed}) of {len(episodes)} successful episodes; H={policy.config.subgoal_interval}, "
-             f"K={policy.config.plan_length}\n\n",
+             (f"- checkpoint: `{args.checkpoint}`; dataset: `{args.dataset_root}`; {args.starts} start frames "
+              f"(seed {args.seed}) of {len(episodes)} successful episodes; H={policy.config.subgoal_interval}, "
+              f"K={policy.config.plan_length}\n\n"),
              "| plan | measure | median | 90th percentile |\n| --- | --- | --- | --- |\n"]
     for name, measures in errors.items():
         for measure, values in measures.items():
             lines.append(f"| {name} | {measure} | {values.median():.3f} | {values.quantile(0.9):.3f} |\n")
-    text = "".join(lines) + "\n"
-    print(text)
-    with MD_PATH.open("a") as f:
-        f.write(text)
+    append_result(MD_PATH, "".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -29,3 +29,10 @@ def header(title: str, info: dict, command: str, date: str) -> str:
         "(the machine is shared: a high load slows every number here)\n"
         f"- code: {info['code']}; python {info['python']}, mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
     )
+
+
+def append_result(path: Path, text: str) -> None:
+    """Print a result section and append it to its results file (earlier sections are kept)."""
+    print(text)
+    with path.open("a") as f:
+        f.write(text)
