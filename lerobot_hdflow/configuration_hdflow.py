@@ -81,7 +81,11 @@ class HDFlowConfig(PreTrainedConfig):
             "VISUAL": NormalizationMode.IDENTITY,  # images stay in [0, 1]; the encoders normalise them
             "STATE": NormalizationMode.MEAN_STD,
             "ENV": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.MIN_MAX,
+            # Standardised, not min-max: the IDM's MSE then weighs each action dimension by its own spread. Under
+            # min-max the rotation parts span ~0.04 of the [-1, 1] range, the IDM fits them no better than noise
+            # and the orientation target integrates every step's error (benchmarks/results/planner_fit.md:
+            # 0.10 -> 0.05 rad per step along planned segments; closed_loop_probe.md: far less tilt).
+            "ACTION": NormalizationMode.MEAN_STD,
         }
     )
     # Lower bound on the standard deviations that MEAN_STD state/environment features are divided by, in the

@@ -16,10 +16,10 @@ def test_preprocessor_normalises_inputs_and_actions_and_postprocessor_undoes_it(
     std = torch.as_tensor(state["std"]).clamp(min=policy.config.state_std_floor)
     expected = (raw["observation.state"] - torch.as_tensor(state["mean"])) / (std + 1e-8)
     torch.testing.assert_close(batch["observation.state"], expected.float())
-    lo, hi = torch.as_tensor(stats["action"]["min"]), torch.as_tensor(stats["action"]["max"])
-    assert batch["action"].min() >= -1 - 1e-5 and batch["action"].max() <= 1 + 1e-5
+    action = stats["action"]  # standardised per dimension, without the floor of the state features
+    expected_action = (raw["action"] - torch.as_tensor(action["mean"])) / (torch.as_tensor(action["std"]) + 1e-8)
+    torch.testing.assert_close(batch["action"], expected_action.float())
     torch.testing.assert_close(post(batch["action"]), raw["action"], atol=1e-5, rtol=1e-5)
-    assert torch.all(hi >= lo)
 
 
 def test_near_constant_state_dims_are_divided_by_the_deviation_floor(point_dataset, tmp_path):
@@ -37,8 +37,8 @@ def test_near_constant_state_dims_are_divided_by_the_deviation_floor(point_datas
     stats["observation.environment_state"]["std"] = std
     floored = normalization_stats(cfg, stats)["observation.environment_state"]["std"]
     assert floored[0] == cfg.state_std_floor and torch.equal(floored[1:], std[1:].clamp(min=cfg.state_std_floor))
-    assert torch.equal(torch.as_tensor(normalization_stats(cfg, stats)["action"]["min"]),
-                       torch.as_tensor(stats["action"]["min"]))  # actions keep their statistics
+    assert torch.equal(torch.as_tensor(normalization_stats(cfg, stats)["action"]["std"]),
+                       torch.as_tensor(stats["action"]["std"]))  # actions keep their statistics
     pre, post = make_hdflow_pre_post_processors(cfg, stats)
     raw = next(training_batches(point_dataset, cfg))
     mean = torch.as_tensor(stats["observation.environment_state"]["mean"]).float()
