@@ -36,8 +36,9 @@ ACTION_POSITION = slice(0, 3)  # action[:3]: the TCP's position step
 ACTION_ROTATION = slice(3, 7)  # action[3:7]: the TCP's delta quaternion (w x y z), normalised by the env
 
 
-def successful_episodes(policy, meta) -> list[dict[str, Tensor]]:
-    """Per successful episode: its filtered latents, recorded TCP positions (m) and normalised actions."""
+def successful_episodes(policy, meta) -> tuple[list[dict[str, Tensor]], Tensor, Tensor]:
+    """Per successful episode: its filtered latents, recorded TCP positions (m) and normalised actions; and the
+    state's normalisation std and mean (to decode latents back to metres)."""
     cfg, wm = policy.config, policy.world_model
     frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
     std = torch.as_tensor(normalization_stats(cfg, meta.stats)["observation.state"]["std"]).float()
