@@ -20,6 +20,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from sim_envs.record import RECORDING_INFO, observation_version_mismatch
+
 # Small networks for a CPU run, and what a budget of about a thousand steps per stage needs: a larger
 # step size than the paper's 1e-4 (tuned for 50k+ steps), and an inverse dynamics model that shapes the
 # latents (lambda_idm 1.0) and learns from successful episodes only (the noise bursts of failed ones
@@ -66,8 +68,16 @@ def run_phase(title: str, cmd: list[str], timings: dict[str, float], env: dict[s
 
 
 def dataset_is_complete(root: Path) -> bool:
-    """A LeRobotDataset the recorder finished: its metadata is written last, atomically."""
-    return (root / "meta" / "info.json").is_file() and (root / "meta" / "episodes").is_dir()
+    """A LeRobotDataset the recorder finished (its metadata is written last, atomically), recorded with the
+    observations the env reports now; a finished one from an older convention is an error, never overwritten."""
+    if not ((root / "meta" / "info.json").is_file() and (root / "meta" / "episodes").is_dir()):
+        return False
+    info = root / RECORDING_INFO
+    mismatch = observation_version_mismatch(json.loads(info.read_text()) if info.is_file() else {})
+    if mismatch:
+        raise SystemExit(f"The demo's dataset {root} cannot be reused: {mismatch}. Move it away or delete it "
+                         "(the demo then records a new one), or pass another --out.")
+    return True
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -12,7 +12,8 @@ line when they start and when they end.
 
 Nothing is overwritten. A cell whose dataset is complete (the recorder moves a dataset into place only
 once it is finalised, with its ``meta/sim_envs_recording.json``) and was recorded with the same settings
-is skipped and reported as such. Any other folder at a cell's path is an error, raised before anything
+is skipped and reported as such; one recorded under another observation convention (see
+``sim_envs.env.OBSERVATION_VERSION``) is an error, as is any other folder at a cell's path is an error, raised before anything
 is recorded. An interrupted run leaves only the recorder's hidden ``.<name>.partial-<pid>`` folders,
 which never look complete: a rerun records those cells again.
 
@@ -36,7 +37,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from sim_envs.provenance import machine_info
-from sim_envs.record import RECORDING_INFO, EnvSettings, record
+from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mismatch, record
 from sim_envs.tasks import TASKS
 
 TASK_LEVELS = {
@@ -109,6 +110,9 @@ def existing_recording(plan: Plan, cell: Cell) -> dict | None:
         raise FileExistsError(f"{path} exists but is not a complete recording (no {RECORDING_INFO}): "
                               "move it away or delete it, or pick another --root.")
     summary = json.loads(info_path.read_text())
+    mismatch = observation_version_mismatch(summary)
+    if mismatch:
+        raise FileExistsError(f"{path} cannot be reused: {mismatch}. Move it away or delete it, or pick another --root.")
     wanted = {"settings": asdict(plan.settings(cell)), "seed": plan.seed, "repo_id": plan.repo_id(cell),
               "successes": plan.successes, "failures": plan.failures}
     different = {k: (summary.get(k), v) for k, v in wanted.items() if summary.get(k) != v}

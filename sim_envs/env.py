@@ -30,6 +30,10 @@ VALID_OBS_TYPES = ("state", "pixels", "pixels_state")
 POSITION_SCALE = 0.02  # m of TCP motion per step for an action component of 1
 MAX_ROTATION = 0.4  # rad: the largest rotation one step's delta quaternion may request
 AGENT_POS_DIM = 21  # see the class docstring
+# What the observation means, stored with every recording (sim_envs.record), so that a dataset recorded under
+# another convention is refused rather than mixed with this env's observations. 1: part quaternions as
+# simulated; 2: axisymmetric parts (a leg, a bulb) without their spin about their own axis.
+OBSERVATION_VERSION = 2
 MAX_TARGET_LEAD = 0.05  # m: the position target never runs further than this ahead of the TCP
 WORKSPACE_LOW = np.array([0.2, -0.45, 0.012])
 WORKSPACE_HIGH = np.array([0.8, 0.45, 0.5])
@@ -64,7 +68,8 @@ class FrankaAssemblyEnv(gym.Env):
     angular velocity (3), gripper width (1), commanded TCP position (3) and orientation (4, same frame):
     the controller's target, which the actions move (a real Franka reports it too, as its desired pose);
     without it the pose the arm is pushing towards in contact is hidden; "environment_state": (7 * n_parts,) part positions and
-    quaternions (w >= 0) in task.part_names order}; "pixels" -> {"pixels": {"front", "wrist"}: uint8
+    quaternions (w >= 0) in task.part_names order; an axisymmetric part's quaternion is its tilt alone, without
+    its spin about its own axis (tasks.base.without_twist)}; "pixels" -> {"pixels": {"front", "wrist"}: uint8
     (S, S, 3) [+ "front_depth", "wrist_depth": float32 (S, S, 1) metres, clipped to 2 m, when use_depth]};
     "pixels_state" -> both.
 

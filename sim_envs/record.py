@@ -50,6 +50,17 @@ EPISODE_SUCCESS = "episode_success"
 RECORDING_INFO = "meta/sim_envs_recording.json"
 
 
+def observation_version_mismatch(summary: dict) -> str | None:
+    """Why a recording (its RECORDING_INFO summary) does not match this env's observations, or None if it does."""
+    from sim_envs.env import OBSERVATION_VERSION
+
+    recorded = int(summary.get("observation_version", 1))  # recordings made before the field existed: 1
+    if recorded == OBSERVATION_VERSION:
+        return None
+    return (f"it was recorded with observation version {recorded} and the env now reports version "
+            f"{OBSERVATION_VERSION} (sim_envs.env.OBSERVATION_VERSION says what changed)")
+
+
 @dataclass(frozen=True)
 class EnvSettings:
     task: str
@@ -334,6 +345,7 @@ def record(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
+    from sim_envs.env import OBSERVATION_VERSION
     from sim_envs.experts import FAILURE_MODES
 
     max_attempts = max_attempts if max_attempts is not None else max(100, 10 * (successes + failures))
@@ -387,6 +399,7 @@ def record(
         dataset.finalize()
         summary = {
             "command": command,
+            "observation_version": OBSERVATION_VERSION,
             "settings": asdict(settings),
             "seed": seed,
             "perturbation": asdict(perturbation) if perturbation is not None else None,

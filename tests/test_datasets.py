@@ -1,6 +1,7 @@
 """`make datasets` (sim_envs.datasets) in miniature: two cells in parallel, the results table, no overwrites."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -68,6 +69,22 @@ def test_a_foreign_folder_at_a_cell_is_an_error(tmp_path, capsys):
         main([*MINI, "--root", str(tmp_path / "ds"), "--results-dir", str(tmp_path / "results")])
     assert "one_leg_low exists but is not a complete recording" in capsys.readouterr().err
     assert not (tmp_path / "ds" / "one_leg_med").exists()  # checked before anything was recorded
+
+
+def test_a_cell_recorded_under_another_observation_convention_is_an_error(mini_run, tmp_path, capsys):
+    """A complete cell from before OBSERVATION_VERSION 2 (no version stored) is refused, not mixed or re-recorded."""
+    base, _, _ = mini_run
+    old = tmp_path / "ds" / "one_leg_low"
+    shutil.copytree(base / "ds" / "one_leg_low", old)
+    info = json.loads((old / RECORDING_INFO).read_text())
+    del info["observation_version"]
+    (old / RECORDING_INFO).write_text(json.dumps(info))
+    before = _files(old)
+    with pytest.raises(SystemExit):
+        main([*MINI, "--root", str(tmp_path / "ds"), "--results-dir", str(tmp_path / "results")])
+    err = capsys.readouterr().err
+    assert "one_leg_low cannot be reused" in err and "observation version 1" in err and "delete it" in err
+    assert _files(old) == before
 
 
 def test_cells_follow_the_paper():

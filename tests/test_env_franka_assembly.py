@@ -6,6 +6,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sim_envs.env import VALID_OBS_TYPES, VALID_RANDOMNESS, VALID_TASKS, FrankaAssemblyEnv
+from sim_envs.robot import quat_mul
+from sim_envs.tasks.base import without_twist
 from sim_envs.tasks.one_leg import LEG_NOMINAL, TABLETOP_NOMINAL
 
 IDENTITY = np.array([0, 0, 0, 1, 0, 0, 0, 0], np.float32)
@@ -122,6 +124,54 @@ def test_observation_reports_the_commanded_pose(env):
     pos, quat = env.tcp_target
     np.testing.assert_allclose(obs["agent_pos"][14:17], pos, atol=1e-6)
     np.testing.assert_allclose(obs["agent_pos"][17:21], quat * np.sign(quat[0]), atol=1e-6)
+
+
+def _quat(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+
+
+def _body_z(q):
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, q)
+    return rot.reshape(3, 3)[:, 2]
+
+
+def test_without_twist_keeps_the_tilt_and_drops_the_spin():
+    """The swing part of q = swing * twist: it maps world z where q maps the body z axis, has no z component,
+    and does not change with a rotation about the body's own axis."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = _quat(rng.normal(size=3), rng.uniform(0, np.pi))
+        spun = quat_mul(q, _quat([0, 0, 1], rng.uniform(-np.pi, np.pi)))  # the same body axis, another spin
+        swing = without_twist(q)
+        np.testing.assert_allclose(without_twist(spun * np.sign(spun[0])), swing, atol=1e-9)
+        assert swing[0] >= 0 and swing[3] == 0 and np.linalg.norm(swing) == pytest.approx(1.0)
+        np.testing.assert_allclose(_body_z(swing), _body_z(q), atol=1e-9)
+    np.testing.assert_allclose(without_twist(_quat([0, 0, 1], 2.0)), [1, 0, 0, 0], atol=1e-12)
+    upside_down = _quat([1, 0, 0], np.pi)  # the spin is undefined: returned as is
+    np.testing.assert_allclose(without_twist(upside_down), upside_down)
+
+
+def test_axisymmetric_parts_are_observed_without_their_spin(env):
+    """The leg's heading at reset (random) and its turns while screwed are not in environment_state; its
+    tilt is. The square tabletop keeps its full orientation."""
+    env.reset(seed=0)
+    task, d, m = env.assembly, env.data, env.model
+    assert task.axisymmetric_parts == ("square_table_leg",)
+    seen = []
+    for yaw in (-2.5, 0.3, 1.9):
+        task.place_part("square_table_leg", [0.48, -0.22, 0.05], yaw)
+        task.place_part("square_table_top", [0.46, 0.07, 0.01], yaw)
+        mujoco.mj_forward(m, d)
+        seen.append(env._observation()["environment_state"])
+    np.testing.assert_allclose([s[10:14] for s in seen], [[1, 0, 0, 0]] * 3, atol=1e-6)
+    assert np.ptp([s[6] for s in seen]) > 0.5  # the tabletop's heading is observed
+    adr = task.part_qpos[1]
+    d.qpos[adr + 3 : adr + 7] = tilted = quat_mul(_quat([1, 0, 0], 0.6), _quat([0, 0, 1], 1.2))
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(env._observation()["environment_state"][10:14], _quat([1, 0, 0], 0.6), atol=1e-6)
+    np.testing.assert_allclose(d.xquat[task.part_bodies[1]], tilted, atol=1e-6)  # the simulation is untouched
 
 
 def test_gripper_sign(env):

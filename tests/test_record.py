@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from sim_envs.env import OBSERVATION_VERSION
 from sim_envs.record import (
     EPISODE_SUCCESS,
     RECORDING_INFO,
@@ -62,6 +63,7 @@ def test_dataset_has_both_labels_from_env(state_dataset):
     assert sorted(labels) == [False, True]
     assert [e["success"] for e in summary["episodes"]] == labels
     assert (root / RECORDING_INFO).exists()
+    assert summary["observation_version"] == OBSERVATION_VERSION
     assert ds[0]["task"] == ds.meta.tasks.index[0]  # the task string is stored with every frame
     assert isinstance(ds[0]["task"], str) and ds[0]["task"]
 

@@ -83,6 +83,21 @@ def yaw_of(quat: np.ndarray) -> float:
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
+def without_twist(quat: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w x y z, w >= 0) with their rotation about the body's own z axis removed.
+
+    Writing q = swing * twist, with twist a rotation about the body z axis (applied first), this returns
+    swing: the shortest-arc rotation taking the world z axis onto the body's z axis, (n, (xw - yz)/n,
+    (xz + yw)/n, 0) with n = |(w, z)|. When n = 0 (the body is upside down) the twist is undefined and q is
+    returned as is.
+    """
+    w, x, y, z = np.moveaxis(np.asarray(quat, dtype=np.float64), -1, 0)
+    n = np.hypot(w, z)
+    safe = np.where(n > 1e-9, n, 1.0)
+    swing = np.stack([n, (x * w - y * z) / safe, (x * z + y * w) / safe, np.zeros_like(n)], axis=-1)
+    return np.where((n > 1e-9)[..., None], swing, quat)
+
+
 def body_axis(data: mujoco.MjData, body: int, axis: int = 2) -> np.ndarray:
     return data.xmat[body].reshape(3, 3)[:, axis].copy()
 
@@ -98,6 +113,11 @@ class AssemblyTask(ABC):
     description: ClassVar[str]
     max_episode_steps: ClassVar[int]
     part_names: ClassVar[tuple[str, ...]]  # bodies with a free joint, in environment_state order
+    # Parts that are solids of revolution about their body z axis (a leg, a bulb). Their rotation about that
+    # axis is invisible (to cameras too) and says nothing about the task, yet a random heading at reset and
+    # the turns of screwing would make it the observation's largest variation: environment_state reports
+    # their orientation without it (see part_poses).
+    axisymmetric_parts: ClassVar[tuple[str, ...]] = ()
     phase_names: ClassVar[tuple[str, ...]]
 
     def __init__(self):
@@ -112,6 +132,7 @@ class AssemblyTask(ABC):
         """Resolve names to ids once the scene is compiled. Subclasses extend this."""
         self.model, self.data = model, data
         self.part_bodies = np.array([model.body(n).id for n in self.part_names])
+        self._axisymmetric_rows = [self.part_names.index(n) for n in self.axisymmetric_parts]
         self.part_qpos = np.array([model.jnt_qposadr[model.body_jntadr[b]] for b in self.part_bodies])
         self.part_dof = np.array([model.jnt_dofadr[model.body_jntadr[b]] for b in self.part_bodies])
         self._lin_vel_dofs = (self.part_dof[:, None] + np.arange(3)).reshape(-1)
@@ -156,10 +177,13 @@ class AssemblyTask(ABC):
         self.data.qvel[self.part_dof[i] : self.part_dof[i] + 6] = 0.0
 
     def part_poses(self) -> np.ndarray:
-        """(n_parts, 7) world poses: position and unit quaternion (w, x, y, z) with w >= 0."""
+        """(n_parts, 7) world poses: position and unit quaternion (w, x, y, z) with w >= 0; the quaternion of an
+        axisymmetric part is its tilt alone (`without_twist`)."""
         poses = np.empty((len(self.part_bodies), 7))
         poses[:, :3], poses[:, 3:] = self.data.xpos[self.part_bodies], self.data.xquat[self.part_bodies]
         poses[:, 3:] *= np.where(poses[:, 3:4] < 0, -1.0, 1.0)
+        for i in self._axisymmetric_rows:
+            poses[i, 3:] = without_twist(poses[i, 3:])
         return poses
 
     def part_speeds(self) -> np.ndarray:

@@ -142,6 +142,7 @@ class LampTask(AssemblyTask):
     )
     max_episode_steps = 1100
     part_names = ("lamp_base", "lamp_bulb", "lamp_hood")
+    axisymmetric_parts = ("lamp_bulb",)
     phase_names = ("push_base", "grasp_bulb", "insert_bulb", "screw_bulb", "grasp_hood", "place_hood", "release")
 
     def __init__(self):

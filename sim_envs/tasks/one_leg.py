@@ -80,6 +80,7 @@ class OneLegTask(AssemblyTask):
     description = "Push the square tabletop into the corner of the fixture, then insert a leg into a hole and screw it in."
     max_episode_steps = 700
     part_names = ("square_table_top", "square_table_leg")
+    axisymmetric_parts = ("square_table_leg",)
     phase_names = ("push_tabletop", "grasp_leg", "insert_leg", "screw_leg", "release")
 
     def __init__(self):

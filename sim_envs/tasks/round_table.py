@@ -130,6 +130,7 @@ class RoundTableTask(AssemblyTask):
     )
     max_episode_steps = 1500
     part_names = ("round_table_top", "round_table_leg", "round_table_base")
+    axisymmetric_parts = ("round_table_leg",)
     phase_names = (
         "push_tabletop", "grasp_leg", "insert_leg", "screw_leg", "grasp_base", "insert_base", "screw_base", "release",
     )
