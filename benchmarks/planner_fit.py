@@ -12,7 +12,8 @@ frames t0 and compares, decoded to the TCP position (cm) and in the planners' st
   and the recorded rotation, in rad: the orientation target integrates every step's error), along the
   segment and for its first action.
 
-A planner that is not better than its baseline has not learned the demonstrations' motion yet; the MPC
+Errors are reported over whole plans and for their first latent (the first subgoal, the segment's first
+step), which is what the MPC loop acts on. A planner that is not better than its baseline has not learned the demonstrations' motion yet; the MPC
 loop cannot do better than its plans. Appends one section to benchmarks/results/planner_fit.md.
 
 Usage: python benchmarks/planner_fit.py --checkpoint <run>/checkpoints/last/pretrained_model
@@ -95,8 +96,12 @@ def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: 
     out = {}
 
     def report(name: str, planned: Tensor, true_latents: Tensor, true_tcp: Tensor) -> None:
+        tcp_error = 100 * (decoded_tcp(policy, planned, std, mean) - true_tcp).norm(dim=-1)
         out[name] = {
-            "TCP error (cm)": 100 * (decoded_tcp(policy, planned, std, mean) - true_tcp).norm(dim=-1),
+            "TCP error (cm)": tcp_error,
+            # What the MPC loop acts on. Over the whole plan the easy tail dominates: subgoals past the
+            # episode's end repeat its final latent, and a segment's last latents sit next to its given end.
+            "TCP error of the first planned latent (cm)": tcp_error[:, 0],
             "latent RMS error (standardised units)": rms(to_planner(planned) - to_planner(true_latents)),
         }
 
