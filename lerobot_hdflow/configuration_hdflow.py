@@ -19,6 +19,7 @@ VALID_LOW_LEVEL_SOURCES = ("gaussian", "held_start")
 VALID_PROJECTION_LOSSES = ("tweedie", "sample")
 VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
 VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
+VALID_PREDICTION_TYPES = ("epsilon", "sample")
 VALID_STAGE1_WINDOWS = ("memory", "loader")
 VALID_IDM_EPISODES = ("all", "successful")
 
@@ -60,7 +61,7 @@ class HDFlowConfig(PreTrainedConfig):
     with fewer subgoals fills the remaining slots with its last latent, so a plan always has K slots.
     The low-level planner's source distribution is ``low_level_source``: "gaussian" (standard rectified
     flow) or "held_start" (the literal reading: the segment held at its start latent, plus
-    ``held_start_noise``).
+    ``held_start_noise``; the default for a rectified-flow low level).
 
     Inference (Algorithm 2, paper-notes item 8): the high-level planner is re-run from the current
     filtered latent every ``replan_interval`` steps (default H), and earlier when the filtered latent is
@@ -154,6 +155,16 @@ class HDFlowConfig(PreTrainedConfig):
     beta_end: float = 2e-2
     cfg_dropout: float = 0.1
     cfg_scale: float = 2.0
+    # What the DDPM denoisers (the high level; the low level of hd and fd) predict, named as in LeRobot's
+    # Diffusion Policy: "sample", the clean latents, or "epsilon", the noise (the paper's L_HL). Default
+    # "sample": each token is a whole latent read through a narrower hidden layer (planner_hidden_dim < latent
+    # size, as with the paper's 512 and 2048), so the output has rank <= planner_hidden_dim. The noise is full
+    # rank: an eps-predictor's MSE cannot go below 1 - hidden / latent (0.67 at the demo's 128 / 384, where its
+    # loss sat at every timestep and unprojected samples diverged), while clean latents lie near a
+    # low-dimensional set: first subgoals 4.2 cm (median) from the demonstrations' against 11.3 cm with
+    # "epsilon" (standing still: 13.4; benchmarks/results/planner_fit.md). Guidance and projection use the
+    # noise estimate either way (diffusion.noise_from_prediction).
+    prediction_type: str = "sample"
     ebm_num_layers: int = 4
     ebm_num_heads: int = 8
     ebm_hidden_dim: int = 512
@@ -176,7 +187,10 @@ class HDFlowConfig(PreTrainedConfig):
     ode_rtol: float = 1e-3
     ode_atol: float = 1e-4
     ode_max_evals: int = 1000  # dopri5 raises beyond this many evaluations (no silent truncation)
-    low_level_source: str = "gaussian"
+    # None: "held_start" where the low level is a rectified flow (hdflow, hf), "gaussian" for a DDPM one (hd, fd).
+    # held_start, the literal reading, fits the demonstrations better: its segments' first latents decode 1.4 cm
+    # (median) from the recorded TCP against 3.0 cm from a Gaussian source (benchmarks/results/planner_fit.md).
+    low_level_source: str | None = None
     held_start_noise: float = 0.05
     # The planners and the energy model work on latents standardised per dimension with the static latent
     # dataset's statistics (latent_dataset.LatentStandardizer; the paper does not say); false: raw latents.
@@ -206,6 +220,8 @@ class HDFlowConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.low_level_source is None and self.variant in VALID_VARIANTS:
+            self.low_level_source = "held_start" if self.low_level_generator == "flow" else "gaussian"
         choices = {
             "variant": (self.variant, VALID_VARIANTS),
             "training_stage": (self.training_stage, VALID_TRAINING_STAGES),
@@ -215,6 +231,7 @@ class HDFlowConfig(PreTrainedConfig):
             "projection_loss": (self.projection_loss, VALID_PROJECTION_LOSSES),
             "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
             "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
+            "prediction_type": (self.prediction_type, VALID_PREDICTION_TYPES),
             "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
             "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
         }

@@ -9,6 +9,9 @@ posterior ``q(x_{t_prev} | x_t, x_0)`` of the kept chain:
 ``beta'_j = 1 - abar[t_j] / abar[t_{j-1}]`` (with ``abar[t_{-1}] = 1``). With
 ``num_inference_steps == num_train_steps`` this reduces to the original schedule.
 
+The denoiser predicts the noise ("epsilon", the paper's objective) or the clean sample ("sample");
+samplers and guidance work on the noise estimate either way (``noise_from_prediction``).
+
 The reverse-step variance is the posterior variance ``beta~`` (DDPM's "fixed small"), which is zero
 on the last step, so the final step returns the mean. Latents are not clipped (they are not
 bounded like images).
@@ -154,6 +157,18 @@ def tweedie_at_level(x_t: Tensor, eps: Tensor, alpha_cumprod: float) -> Tensor:
 def forward_diffuse_to_level(x0: Tensor, noise: Tensor, alpha_cumprod: float) -> Tensor:
     """q_sample at a noise level given as a Python float."""
     return math.sqrt(alpha_cumprod) * x0 + math.sqrt(1.0 - alpha_cumprod) * noise
+
+
+PREDICTION_TYPES = ("epsilon", "sample")
+
+
+def noise_from_prediction(x_t: Tensor, prediction: Tensor, alpha_cumprod: float, prediction_type: str) -> Tensor:
+    """The noise estimate eps at level abar from a denoiser's output: the output itself for "epsilon", and
+    eps = (x_t - sqrt(abar) x0) / sqrt(1 - abar) for a clean-sample prediction x0 ("sample"). Affine in the
+    output, so classifier-free guidance on either gives the same eps."""
+    if prediction_type == "epsilon":
+        return prediction
+    return (x_t - math.sqrt(alpha_cumprod) * prediction) / math.sqrt(1.0 - alpha_cumprod)
 
 
 def reverse_step_mean(x_t: Tensor, eps: Tensor, step: ReverseStep) -> Tensor:

@@ -28,7 +28,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from lerobot_hdflow.diffusion import DDPMSchedule, ddpm_reverse_loop, q_sample, tweedie_at_level, tweedie_estimate
+from lerobot_hdflow.diffusion import (
+    PREDICTION_TYPES,
+    DDPMSchedule,
+    ddpm_reverse_loop,
+    noise_from_prediction,
+    q_sample,
+    tweedie_at_level,
+    tweedie_estimate,
+)
 from lerobot_hdflow.energy_model import EnergyModel
 from lerobot_hdflow.networks import Conditioning, SequenceDenoiser, masked_mse
 from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
@@ -92,6 +100,7 @@ class HighLevelPlanner(nn.Module):
         flow_ode_rtol: float = 1e-3,
         flow_ode_atol: float = 1e-4,
         flow_ode_max_evals: int = 1000,
+        prediction_type: str = "epsilon",
     ):
         super().__init__()
         if generator not in GENERATORS:
@@ -100,6 +109,8 @@ class HighLevelPlanner(nn.Module):
             raise ValueError(f"cfg_dropout must be in [0, 1), got {cfg_dropout}.")
         if projection_denoiser not in ("guided_sample", "reverse_step"):
             raise ValueError(f"projection_denoiser must be 'guided_sample' or 'reverse_step', got {projection_denoiser!r}.")
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
         if projection_loss_source not in ("tweedie", "sample"):
             raise ValueError(f"projection_loss_source must be 'tweedie' or 'sample', got {projection_loss_source!r}.")
         if flow_ode_method not in ODE_METHODS:
@@ -113,6 +124,7 @@ class HighLevelPlanner(nn.Module):
         self.cfg_scale = cfg_scale
         self.ebm_scale = ebm_scale
         self.projection_denoiser = projection_denoiser
+        self.prediction_type = prediction_type
         self.projection_loss_source = projection_loss_source
         self.flow_ode_method = flow_ode_method
         self.flow_ode_steps = flow_ode_steps
@@ -163,9 +175,11 @@ class HighLevelPlanner(nn.Module):
         if self.generator == "diffusion":
             t = self.schedule.sample_timesteps(b, device, generator)
             x_t = q_sample(self.schedule, subgoals, t, noise)
-            eps = self.denoiser(x_t, t.float(), context, subgoal_mask, drop)
-            loss = masked_mse(eps, noise, subgoal_mask)
-            estimate = tweedie_estimate(self.schedule, x_t, t, eps)
+            out = self.denoiser(x_t, t.float(), context, subgoal_mask, drop)
+            if self.prediction_type == "sample":
+                loss, estimate = masked_mse(out, subgoals, subgoal_mask), out
+            else:
+                loss, estimate = masked_mse(out, noise, subgoal_mask), tweedie_estimate(self.schedule, x_t, t, out)
             # The Tweedie estimate amplifies eps errors by sqrt((1 - abar) / abar) (about 150 at
             # t = T); weighting its projection residual by abar_t keeps each term O(1).
             weights = self.schedule.alphas_cumprod[t]
@@ -258,7 +272,8 @@ class HighLevelPlanner(nn.Module):
         cache: dict[str, Tensor] = {}
 
         def predict_noise(x_l: Tensor, j: int) -> Tensor:
-            eps = self._guided_prediction(x_l, conditioning.at(j), mask2, cfg_scale)
+            eps = noise_from_prediction(x_l, self._guided_prediction(x_l, conditioning.at(j), mask2, cfg_scale),
+                                        sched.reverse_steps[j].alpha_cumprod, self.prediction_type)
             cache["eps"] = eps
             return eps
 
@@ -283,7 +298,8 @@ class HighLevelPlanner(nn.Module):
                 return x_prev
             step = sched.reverse_steps[j]
             if literal_tweedie:
-                eps_prev = self.denoiser(x_prev, mask=subgoal_mask, conditioning=conditioning_cond.at(j - 1))
+                prediction = self.denoiser(x_prev, mask=subgoal_mask, conditioning=conditioning_cond.at(j - 1))
+                eps_prev = noise_from_prediction(x_prev, prediction, step.alpha_cumprod_prev, self.prediction_type)
                 x0_hat = tweedie_at_level(x_prev, eps_prev, step.alpha_cumprod_prev)
             else:
                 x0_hat = tweedie_at_level(x_l, cache["eps"], step.alpha_cumprod)

@@ -8,7 +8,8 @@ the ODE from u = 0 to 1 (dopri5 by default). Source tau_0 (paper-notes item 6):
   "gaussian": tau_0 ~ N(0, I) (standard rectified flow);
   "held_start": tau_0 = z_{k-1} repeated H times + held_start_noise * N(0, I) (the literal reading:
   a standing-still segment transported into the demonstrated one).
-generator="diffusion" (the paper's hd ablation): DDPM eps prediction, 100 respaced steps.
+generator="diffusion" (the paper's hd ablation): DDPM (``prediction_type``: the noise or the clean
+segment, see diffusion.py), 100 respaced steps.
 Flat diffusion (fd ablation): the same class with generator="diffusion",
 segment_length = T_max, z_end = z_goal, and ``segment_mask`` marking each episode's real steps.
 No classifier-free guidance at this level (the paper uses it for the high level only).
@@ -19,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from lerobot_hdflow.diffusion import DDPMSchedule, ddpm_reverse_loop, q_sample
+from lerobot_hdflow.diffusion import PREDICTION_TYPES, DDPMSchedule, ddpm_reverse_loop, noise_from_prediction, q_sample
 from lerobot_hdflow.networks import SequenceDenoiser, masked_mse
 from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
 
@@ -52,8 +53,11 @@ class LowLevelPlanner(nn.Module):
         num_inference_steps: int = 100,
         beta_start: float = 1e-4,
         beta_end: float = 2e-2,
+        prediction_type: str = "epsilon",
     ):
         super().__init__()
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}.")
         if generator not in LOW_LEVEL_GENERATORS:
             raise ValueError(f"Unknown low-level generator {generator!r}; choose one of {LOW_LEVEL_GENERATORS}.")
         if ode_method not in ODE_METHODS:
@@ -74,6 +78,7 @@ class LowLevelPlanner(nn.Module):
         self.ode_max_evals = ode_max_evals
         self.source = source
         self.held_start_noise = held_start_noise
+        self.prediction_type = prediction_type  # of the DDPM (diffusion) generator only
         self.denoiser = SequenceDenoiser(
             latent_dim, segment_length, 2, hidden_dim, num_layers, num_heads, mlp_ratio, dropout
         )
@@ -118,8 +123,9 @@ class LowLevelPlanner(nn.Module):
             pred = self.denoiser(x_u, u * FLOW_TIME_SCALE, context, segment_mask)
         else:
             t = self.schedule.sample_timesteps(b, device, generator)
-            target = torch.randn(segment.shape, device=device, dtype=segment.dtype, generator=generator)
-            pred = self.denoiser(q_sample(self.schedule, segment, t, target), t.float(), context, segment_mask)
+            noise = torch.randn(segment.shape, device=device, dtype=segment.dtype, generator=generator)
+            pred = self.denoiser(q_sample(self.schedule, segment, t, noise), t.float(), context, segment_mask)
+            target = segment if self.prediction_type == "sample" else noise
         return masked_mse(pred, target, segment_mask)
 
     @torch.no_grad()
@@ -153,7 +159,8 @@ class LowLevelPlanner(nn.Module):
             conditioning = self.denoiser.condition(context, sched.inference_timesteps[:, None].expand(-1, b))
 
             def predict_noise(x_l: Tensor, j: int) -> Tensor:
-                return self.denoiser(x_l, mask=segment_mask, conditioning=conditioning.at(j))
+                prediction = self.denoiser(x_l, mask=segment_mask, conditioning=conditioning.at(j))
+                return noise_from_prediction(x_l, prediction, sched.reverse_steps[j].alpha_cumprod, self.prediction_type)
 
             out = ddpm_reverse_loop(sched, predict_noise, x, generator=generator)
         if segment_mask is not None:

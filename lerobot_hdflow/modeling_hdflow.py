@@ -96,7 +96,7 @@ def make_high_level_planner(config: HDFlowConfig, latent_dim: int) -> HighLevelP
         **_schedule(config), cfg_dropout=config.cfg_dropout, cfg_scale=config.cfg_scale,
         ebm_scale=config.ebm_guidance_scale, projection_window=tuple(config.projection_window),
         projection_denoiser=config.projection_denoiser, projection_loss_source=config.projection_loss,
-        flow_ode_method=config.ode_solver, flow_ode_steps=config.ode_steps,
+        flow_ode_method=config.ode_solver, flow_ode_steps=config.ode_steps, prediction_type=config.prediction_type,
     )
 
 
@@ -107,7 +107,7 @@ def make_low_level_planner(config: HDFlowConfig, latent_dim: int) -> LowLevelPla
         latent_dim, length, generator=config.low_level_generator, **_transformer_sizes(config),
         ode_method=config.ode_solver, ode_steps=config.ode_steps, ode_rtol=config.ode_rtol,
         ode_atol=config.ode_atol, ode_max_evals=config.ode_max_evals, source=config.low_level_source,
-        held_start_noise=config.held_start_noise, **_schedule(config),
+        held_start_noise=config.held_start_noise, prediction_type=config.prediction_type, **_schedule(config),
     )
 
 

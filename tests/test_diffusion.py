@@ -9,6 +9,7 @@ from lerobot_hdflow.diffusion import (
     DDPMSchedule,
     ddpm_reverse_loop,
     linear_beta_schedule,
+    noise_from_prediction,
     q_sample,
     respaced_timesteps,
     reverse_step_mean,
@@ -149,3 +150,14 @@ def test_respaced_sampling_of_a_gaussian_follows_the_exact_linear_recursion():
         assert out.std().item() == pytest.approx(math.sqrt(var), rel=0.02)
         if check_data_std:
             assert math.sqrt(var) == pytest.approx(s, rel=0.02) and mean == pytest.approx(m, abs=1e-3)
+
+
+def test_noise_from_a_clean_sample_prediction_is_the_noise_that_was_added():
+    sched = DDPMSchedule(1000, num_inference_steps=10)
+    g = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(4, 3, 5, generator=g), torch.randn(4, 3, 5, generator=g)
+    for t in (0, 400, 999):
+        x_t = q_sample(sched, x0, torch.full((4,), t), noise)
+        abar = float(sched.alphas_cumprod[t])
+        assert torch.allclose(noise_from_prediction(x_t, x0, abar, "sample"), noise, atol=2e-3)
+        assert noise_from_prediction(x_t, noise, abar, "epsilon") is noise

@@ -205,6 +205,57 @@ def test_high_level_loss_ignores_padding_and_returns_projection_loss():
     assert sample_src.denoiser.head.weight.grad.abs().sum() > 0  # differentiable through the chain
 
 
+class ConstantDenoiser(torch.nn.Module):
+    """Stands in for the DiT: outputs `value` ((1 or B), K, D) whatever its input; keeps its conditioning API."""
+
+    def __init__(self, inner, value):
+        super().__init__()
+        self.inner, self.value = inner, value
+
+    def condition(self, *args, **kwargs):
+        return self.inner.condition(*args, **kwargs)
+
+    def forward(self, x, *args, **kwargs):
+        return self.value.expand(x.shape[0], -1, -1) if self.value.shape[0] == 1 else self.value
+
+
+def test_sample_prediction_of_a_single_plan_samples_exactly_that_plan():
+    """If every training plan is x*, the ideal clean-sample predictor outputs x* everywhere: DDPM sampling with
+    it (noise estimate converted from the prediction, CFG and all) must return x* itself."""
+    hl = _tiny_hl(prediction_type="sample")
+    target = torch.randn(1, K, D, generator=torch.Generator().manual_seed(3))
+    hl.denoiser = ConstantDenoiser(hl.denoiser, target)
+    zs, zg = _context()
+    out = hl.sample(zs, zg, generator=torch.Generator().manual_seed(4))
+    assert torch.allclose(out, target.expand(3, -1, -1), atol=1e-4)
+
+
+def test_sample_prediction_loss_regresses_the_clean_subgoals_and_is_the_estimate():
+    zs, zg = _context()
+    sg = torch.randn(3, K, D, generator=torch.Generator().manual_seed(10))
+    hl = _tiny_hl(prediction_type="sample")
+    hl.denoiser = ConstantDenoiser(hl.denoiser, sg)
+    loss, extras = hl.loss(sg, None, zs, zg, generator=torch.Generator().manual_seed(12))
+    assert loss.item() == pytest.approx(0.0, abs=1e-10)
+    assert torch.equal(extras["denoised_estimate"], sg)
+    eps_hl = _tiny_hl()  # the same output read as a noise prediction is far off
+    eps_hl.denoiser = ConstantDenoiser(eps_hl.denoiser, sg)
+    assert eps_hl.loss(sg, None, zs, zg, generator=torch.Generator().manual_seed(12))[0] > 1.0
+    with pytest.raises(ValueError, match="prediction_type"):
+        HighLevelPlanner(D, K, prediction_type="v")
+
+
+def test_low_level_ddpm_with_sample_prediction_regresses_and_samples_the_segment():
+    torch.manual_seed(0)
+    ll = LowLevelPlanner(D, 6, generator="diffusion", num_layers=1, num_heads=2, hidden_dim=32, num_inference_steps=20,
+                         prediction_type="sample")
+    zs, ze = _context()
+    segment = torch.randn(1, 6, D, generator=torch.Generator().manual_seed(5))
+    ll.denoiser = ConstantDenoiser(ll.denoiser, segment)
+    assert ll.loss(segment.expand(3, -1, -1), zs, ze).item() == pytest.approx(0.0, abs=1e-10)
+    assert torch.allclose(ll.sample(zs, ze, generator=torch.Generator().manual_seed(6)), segment.expand(3, -1, -1), atol=1e-4)
+
+
 def _mixture(n, g):
     sign = torch.randint(0, 2, (n, 1), generator=g) * 2 - 1
     return torch.cat([2.0 * sign, torch.zeros(n, 1)], dim=1) + 0.3 * torch.randn(n, 2, generator=g)

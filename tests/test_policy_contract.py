@@ -122,6 +122,12 @@ def test_variant_switches_resolve_from_the_variant():
     assert (hf.use_ebm_guidance, hf.use_manifold_projection, hf.high_level_generator) == (False, False, "flow")
     fd = HDFlowConfig(device="cpu", variant="fd", subgoal_interval=35, num_subgoals=20)
     assert fd.plan_length == 700 and not fd.has_high_level
+    # The rectified-flow low levels start from the segment held at its start (the literal reading); DDPM ones
+    # from noise. An explicit choice is kept.
+    assert [HDFlowConfig(device="cpu", variant=v).low_level_source for v in ("hdflow", "hf", "hd")] == [
+        "held_start", "held_start", "gaussian"]
+    assert fd.low_level_source == "gaussian"
+    assert HDFlowConfig(device="cpu", low_level_source="gaussian").low_level_source == "gaussian"
 
 
 def test_stage_one_windows_end_with_the_goal_frame(point_dataset):
