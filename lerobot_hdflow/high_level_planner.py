@@ -1,6 +1,7 @@
 """High-level planner: conditional generator of K latent subgoals given c = (z_start, z_goal).
 
-generator="diffusion" (HDFlow): DDPM with a DiT (eps prediction), classifier-free guidance, and the
+generator="diffusion" (HDFlow): DDPM with a DiT (``prediction_type``: the noise, as the paper, or the clean
+subgoals; guidance and projection use the noise estimate either way), classifier-free guidance, and the
 two-step manifold-aware EBM guidance of the paper at inference:
   Step 1 (guided sampling): z_temp ~ N(mu_theta(z_l) - w_ebm * Sigma_l * grad_z E(z_l | c), Sigma_l).
     The sign follows the stated intent (paper-notes item 3): p(success | z) ~ exp(-E), so the mean

@@ -12,9 +12,9 @@ line when they start and when they end.
 
 Nothing is overwritten. A cell whose dataset is complete (the recorder moves a dataset into place only
 once it is finalised, with its ``meta/sim_envs_recording.json``) and was recorded with the same settings
-is skipped and reported as such; one recorded under another observation convention (see
-``sim_envs.env.OBSERVATION_VERSION``) is an error, as is any other folder at a cell's path is an error, raised before anything
-is recorded. An interrupted run leaves only the recorder's hidden ``.<name>.partial-<pid>`` folders,
+is skipped and reported as such. One recorded under another observation convention (see
+``sim_envs.env.OBSERVATION_VERSION``), or any other folder at a cell's path, is an error, raised before
+anything is recorded. An interrupted run leaves only the recorder's hidden ``.<name>.partial-<pid>`` folders,
 which never look complete: a rerun records those cells again.
 
 Afterwards the expert success table (per cell: plain-expert attempts and their success rate,
