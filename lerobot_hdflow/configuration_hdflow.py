@@ -11,6 +11,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from lerobot_hdflow.diffusion import PREDICTION_TYPES
+
 VALID_VARIANTS = ("hdflow", "hd", "hf", "fd")
 VALID_TRAINING_STAGES = ("both", "world_model", "planner")
 VALID_ODE_SOLVERS = ("dopri5", "euler", "midpoint", "rk4")
@@ -19,7 +21,6 @@ VALID_LOW_LEVEL_SOURCES = ("gaussian", "held_start")
 VALID_PROJECTION_LOSSES = ("tweedie", "sample")
 VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
 VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
-VALID_PREDICTION_TYPES = ("epsilon", "sample")
 VALID_STAGE1_WINDOWS = ("memory", "loader")
 VALID_IDM_EPISODES = ("all", "successful")
 
@@ -231,7 +232,7 @@ class HDFlowConfig(PreTrainedConfig):
             "projection_loss": (self.projection_loss, VALID_PROJECTION_LOSSES),
             "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
             "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
-            "prediction_type": (self.prediction_type, VALID_PREDICTION_TYPES),
+            "prediction_type": (self.prediction_type, PREDICTION_TYPES),
             "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
             "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
         }

@@ -109,6 +109,7 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"projection_window": (0.7, 0.2)}, "projection_window"),
         ({"num_inference_steps": 2000}, "num_inference_steps"),
         ({"sequence_length": 1}, "sequence_length"),
+        ({"prediction_type": "v_prediction"}, "prediction_type"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
