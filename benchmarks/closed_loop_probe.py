@@ -21,6 +21,7 @@ from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, ma
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 from sim_envs.env import FrankaAssemblyEnv
+from sim_envs.tasks.base import without_twist
 
 MD_PATH = RESULTS_DIR / "closed_loop_probe.md"
 REPORT_TIMES = (25, 50, 100, 200, 400)
@@ -29,7 +30,7 @@ REPORT_TIMES = (25, 50, 100, 200, 400)
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
     """Swing (tilt away from the vertical) and twist (yaw) of a unit quaternion w, x, y, z, in degrees."""
     w, _, _, z = quat
-    tilt = 2 * math.acos(min(1.0, math.sqrt(w * w + z * z)))
+    tilt = 2 * math.acos(min(1.0, float(without_twist(quat)[0])))  # the swing's w is |(w, z)|
     yaw = 2 * math.atan2(z, w) if w * w + z * z > 1e-12 else 0.0
     yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
     return math.degrees(tilt), math.degrees(yaw)
