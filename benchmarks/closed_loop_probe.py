@@ -9,9 +9,11 @@ Appends one section to benchmarks/results/closed_loop_probe.md.
 
 Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seeds 3] [--task one_leg] [--randomness low] [--max-steps N] [--label text]
+           [--inference NAME=VALUE ...]   (an inference setting of HDFlowConfig, e.g. segment_replan_interval=1)
 """
 
 import argparse
+import json
 import math
 
 import numpy as np
@@ -25,6 +27,9 @@ from sim_envs.tasks.base import without_twist
 
 MD_PATH = RESULTS_DIR / "closed_loop_probe.md"
 REPORT_TIMES = (25, 50, 100, 200, 400)
+# HDFlowConfig fields read only at inference (Algorithm 2's MPC loop): overriding them needs no retraining.
+INFERENCE_SETTINGS = ("replan_interval", "subgoal_reached_distance", "plan_drift_distance", "segment_replan_interval",
+                      "idm_current_latent", "ebm_guidance_scale")
 
 
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
@@ -70,15 +75,25 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the task's episode limit")
     p.add_argument("--label", default="")
+    p.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
+                   help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
     args = p.parse_args()
     torch.set_num_threads(1)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
+    for setting in args.inference:
+        name, _, value = setting.partition("=")
+        if name not in INFERENCE_SETTINGS:
+            raise SystemExit(f"--inference {setting!r}: not an inference setting; valid: {sorted(INFERENCE_SETTINGS)}")
+        setattr(policy.config, name, json.loads(value))
+    # The config's own checks (e.g. segment_replan_interval < replan_interval) on the overridden values.
+    policy.config.__post_init__()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
     env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
     max_steps = args.max_steps or env.assembly.max_episode_steps
     episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
-             f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps\n\n",
+             f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps; "
+             f"inference overrides: {', '.join(args.inference) or 'none'}\n\n",
              ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
               "| --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:
