@@ -10,6 +10,7 @@ Appends one section to benchmarks/results/closed_loop_probe.md.
 Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seeds 3] [--task one_leg] [--randomness low] [--max-steps N] [--label text]
            [--inference NAME=VALUE ...]   (an inference setting of HDFlowConfig, e.g. segment_replan_interval=1)
+           [--without-projection]         (the high level samples without manifold projection, the paper's ablation)
 """
 
 import argparse
@@ -77,9 +78,13 @@ def main() -> None:
     p.add_argument("--label", default="")
     p.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
                    help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
+    p.add_argument("--without-projection", action="store_true",
+                   help="sample the high level without manifold projection (the paper's ablation; same checkpoint)")
     args = p.parse_args()
     torch.set_num_threads(1)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
+    if args.without_projection:
+        policy.projector = None
     for setting in args.inference:
         name, _, value = setting.partition("=")
         if name not in INFERENCE_SETTINGS:
@@ -93,7 +98,8 @@ def main() -> None:
     episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps; "
-             f"inference overrides: {', '.join(args.inference) or 'none'}\n\n",
+             f"inference overrides: {', '.join(args.inference) or 'none'}; manifold projection "
+             f"{'off (--without-projection)' if args.without_projection else 'as configured'}\n\n",
              ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
               "| --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:

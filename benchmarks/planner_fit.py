@@ -17,7 +17,7 @@ step), which is what the MPC loop acts on. A planner that is not better than its
 loop cannot do better than its plans. Appends one section to benchmarks/results/planner_fit.md.
 
 Usage: python benchmarks/planner_fit.py --checkpoint <run>/checkpoints/last/pretrained_model
-           --dataset-root <dataset> [--starts 64] [--seed 0] [--label text]
+           --dataset-root <dataset> [--starts 64] [--seed 0] [--label text] [--without-projection]
 """
 
 import argparse
@@ -134,11 +134,15 @@ def main() -> None:
     p.add_argument("--starts", type=int, default=64, help="start frames drawn from successful episodes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--label", default="")
+    p.add_argument("--without-projection", action="store_true",
+                   help="sample the high level without manifold projection (the paper's ablation; same checkpoint)")
     args = p.parse_args()
     torch.set_num_threads(1)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
     if not policy.planners_trained:
         raise SystemExit(f"{args.checkpoint} has no trained planners (stage 2 never ran); give a stage-2 checkpoint.")
+    if args.without_projection:
+        policy.projector = None
     meta = LeRobotDatasetMetadata("local/planner_fit", root=args.dataset_root)
     with torch.no_grad():
         episodes, std, mean = successful_episodes(policy, meta)
@@ -147,7 +151,8 @@ def main() -> None:
     lines = [header(f"Planner fit: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              (f"- checkpoint: `{args.checkpoint}`; dataset: `{args.dataset_root}`; {args.starts} start frames "
               f"(seed {args.seed}) of {len(episodes)} successful episodes; H={policy.config.subgoal_interval}, "
-              f"K={policy.config.plan_length}\n\n"),
+              f"K={policy.config.plan_length}; manifold projection "
+              f"{'off (--without-projection)' if args.without_projection else 'as configured'}\n\n"),
              "| plan | measure | median | 90th percentile |\n| --- | --- | --- | --- |\n"]
     for name, measures in errors.items():
         for measure, values in measures.items():
