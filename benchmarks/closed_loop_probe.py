@@ -19,7 +19,8 @@ import math
 
 import numpy as np
 import torch
-from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
+from sim_bench_utils import (RESULTS_DIR, add_projection_switch, append_result, apply_projection_switch,
+                             command_line, header, machine_info, now)
 
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
@@ -78,13 +79,11 @@ def main() -> None:
     p.add_argument("--label", default="")
     p.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
                    help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
-    p.add_argument("--without-projection", action="store_true",
-                   help="sample the high level without manifold projection (the paper's ablation; same checkpoint)")
+    add_projection_switch(p)
     args = p.parse_args()
     torch.set_num_threads(1)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
-    if args.without_projection:
-        policy.projector = None
+    projection = apply_projection_switch(policy, args)
     for setting in args.inference:
         name, _, value = setting.partition("=")
         if name not in INFERENCE_SETTINGS:
@@ -98,8 +97,7 @@ def main() -> None:
     episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps; "
-             f"inference overrides: {', '.join(args.inference) or 'none'}; manifold projection "
-             f"{'off (--without-projection)' if args.without_projection else 'as configured'}\n\n",
+             f"inference overrides: {', '.join(args.inference) or 'none'}; {projection}\n\n",
              ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
               "| --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:

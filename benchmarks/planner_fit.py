@@ -24,7 +24,8 @@ import argparse
 
 import torch
 from torch import Tensor
-from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
+from sim_bench_utils import (RESULTS_DIR, add_projection_switch, append_result, apply_projection_switch,
+                             command_line, header, machine_info, now)
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
@@ -134,15 +135,13 @@ def main() -> None:
     p.add_argument("--starts", type=int, default=64, help="start frames drawn from successful episodes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--label", default="")
-    p.add_argument("--without-projection", action="store_true",
-                   help="sample the high level without manifold projection (the paper's ablation; same checkpoint)")
+    add_projection_switch(p)
     args = p.parse_args()
     torch.set_num_threads(1)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
     if not policy.planners_trained:
         raise SystemExit(f"{args.checkpoint} has no trained planners (stage 2 never ran); give a stage-2 checkpoint.")
-    if args.without_projection:
-        policy.projector = None
+    projection = apply_projection_switch(policy, args)
     meta = LeRobotDatasetMetadata("local/planner_fit", root=args.dataset_root)
     with torch.no_grad():
         episodes, std, mean = successful_episodes(policy, meta)
@@ -151,8 +150,7 @@ def main() -> None:
     lines = [header(f"Planner fit: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              (f"- checkpoint: `{args.checkpoint}`; dataset: `{args.dataset_root}`; {args.starts} start frames "
               f"(seed {args.seed}) of {len(episodes)} successful episodes; H={policy.config.subgoal_interval}, "
-              f"K={policy.config.plan_length}; manifold projection "
-              f"{'off (--without-projection)' if args.without_projection else 'as configured'}\n\n"),
+              f"K={policy.config.plan_length}; {projection}\n\n"),
              "| plan | measure | median | 90th percentile |\n| --- | --- | --- | --- |\n"]
     for name, measures in errors.items():
         for measure, values in measures.items():

@@ -1,5 +1,6 @@
 """Shared bits of the sim_envs benchmarks: which machine a number comes from, and the results file."""
 
+import argparse
 import datetime
 import shlex
 import sys
@@ -36,3 +37,17 @@ def append_result(path: Path, text: str) -> None:
     print(text)
     with path.open("a") as f:
         f.write(text)
+
+
+def add_projection_switch(parser: argparse.ArgumentParser) -> None:
+    """--without-projection: sample a checkpoint's high level without manifold projection (the paper's ablation)."""
+    parser.add_argument("--without-projection", action="store_true",
+                        help="sample the high level without manifold projection (the paper's ablation; same checkpoint)")
+
+
+def apply_projection_switch(policy, args: argparse.Namespace) -> str:
+    """Switch the policy's manifold projection off when asked; returns the results files' wording of the choice."""
+    if args.without_projection:
+        policy.projector = None
+        return "manifold projection off (--without-projection)"
+    return "manifold projection as configured"
