@@ -9,7 +9,7 @@ Appends one section to benchmarks/results/closed_loop_probe.md.
 
 Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seeds 3] [--task one_leg] [--randomness low] [--max-steps N] [--label text]
-           [--inference NAME=VALUE ...]   (an inference setting of HDFlowConfig, e.g. segment_replan_interval=1)
+           [--inference NAME=VALUE ...]   (an inference setting of HDFlowConfig, e.g. segment_replan_interval=1 or ode_solver='"euler"')
            [--without-projection]         (the high level samples without manifold projection, the paper's ablation)
 """
 
@@ -22,6 +22,7 @@ import torch
 from sim_bench_utils import (RESULTS_DIR, add_projection_switch, append_result, apply_projection_switch,
                              command_line, header, machine_info, now)
 
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 from sim_envs.env import FrankaAssemblyEnv
@@ -29,9 +30,10 @@ from sim_envs.tasks.base import without_twist
 
 MD_PATH = RESULTS_DIR / "closed_loop_probe.md"
 REPORT_TIMES = (25, 50, 100, 200, 400)
-# HDFlowConfig fields read only at inference (Algorithm 2's MPC loop): overriding them needs no retraining.
+# HDFlowConfig fields that only shape inference (Algorithm 2's MPC loop and the samplers' solvers and guidance),
+# not the weights: overriding them needs no retraining.
 INFERENCE_SETTINGS = ("replan_interval", "subgoal_reached_distance", "plan_drift_distance", "segment_replan_interval",
-                      "idm_current_latent", "ebm_guidance_scale")
+                      "idm_current_latent", "ebm_guidance_scale", "cfg_scale", "ode_solver", "ode_steps")
 
 
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
@@ -82,15 +84,16 @@ def main() -> None:
     add_projection_switch(p)
     args = p.parse_args()
     torch.set_num_threads(1)
-    policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
-    projection = apply_projection_switch(policy, args)
+    config = PreTrainedConfig.from_pretrained(args.checkpoint)
     for setting in args.inference:
         name, _, value = setting.partition("=")
         if name not in INFERENCE_SETTINGS:
             raise SystemExit(f"--inference {setting!r}: not an inference setting; valid: {sorted(INFERENCE_SETTINGS)}")
-        setattr(policy.config, name, json.loads(value))
+        setattr(config, name, json.loads(value))
     # The config's own checks (e.g. segment_replan_interval < replan_interval) on the overridden values.
-    policy.config.__post_init__()
+    config.__post_init__()
+    policy = HDFlowPolicy.from_pretrained(args.checkpoint, config=config).eval()
+    projection = apply_projection_switch(policy, args)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
     env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
     max_steps = args.max_steps or env.assembly.max_episode_steps
