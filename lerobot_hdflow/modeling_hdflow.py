@@ -25,10 +25,12 @@ from importlib.resources import files
 
 import torch
 from huggingface_hub import ModelCard, ModelCardData
+from safetensors.torch import load_file as load_safetensors_file
 from torch import Tensor
 
 from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
 from lerobot.utils.constants import ACTION
+from lerobot.utils.device_utils import resolve_safetensors_device
 
 from .configuration_hdflow import HDFlowConfig
 from .energy_model import EnergyModel, energy_contrastive_loss
@@ -49,6 +51,8 @@ from .world_model import WorldModel
 logger = logging.getLogger(__name__)
 
 STAGE_WORLD_MODEL, STAGE_PLANNER = 1, 2
+# State-dict entries that stage 2 fits (planners, energy model, latent standardiser, manifold bank, goal latents).
+STAGE_2_STATE_PREFIXES = ("high_level.", "low_level.", "energy_model.", "planner_latents.", "projector.", "task_goals")
 # True while `HDFlowPolicy.from_pretrained` constructs a policy whose weights it loads from a checkpoint next.
 _LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("hdflow_loading_checkpoint", default=False)
 
@@ -176,6 +180,23 @@ class HDFlowPolicy(PreTrainedPolicy):
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
         finally:
             _LOADING_CHECKPOINT.reset(token)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file, map_location, strict):
+        """LeRobot's weight loading, except for stage 2 on a stage-1 checkpoint: its planners were never trained
+        (no goal latents yet), so only the world model's weights are taken and the planners stay as this config
+        builds them. Stage-2 variants (subgoal interval or count, planner sizes) then share one world model."""
+        if model.config.training_stage != "planner" or model.planners_trained:
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        stored = load_safetensors_file(model_file, device=resolve_safetensors_device(map_location))
+        kept = {k: v for k, v in stored.items() if not k.startswith(STAGE_2_STATE_PREFIXES)}
+        missing, unexpected = model.load_state_dict(kept, strict=False)
+        missing = [k for k in missing if not k.startswith(STAGE_2_STATE_PREFIXES)]
+        if missing or unexpected:
+            raise ValueError(f"{model_file} is not a stage-1 checkpoint of this policy's world model: missing "
+                             f"{missing[:5]}, unexpected {unexpected[:5]}. Stage-1 settings (sizes, inputs) must "
+                             "match the checkpoint's.")
+        return model
 
     # ------------------------------------------------------------------ LeRobot contract
     def get_optim_params(self) -> list:

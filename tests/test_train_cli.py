@@ -84,6 +84,23 @@ def test_planner_stage_alone_from_policy_path(point_dataset, two_stage_run, tmp_
     assert after.projector is None and after.config.training_stage == "planner"
 
 
+def test_planner_stage_on_a_stage_1_checkpoint_with_other_planner_shapes(point_dataset, two_stage_run, tmp_path):
+    """The checkpoint at the stage switch has untrained planners: stage 2 may build them with another subgoal
+    interval and count (the subgoal-count study on one world model) and keeps the world model as it was."""
+    ckpt = checkpoint(two_stage_run[0], "000020")
+    out = tmp_path / "other_shapes"
+    output = run_train(point_dataset, out, f"--policy.path={ckpt}", "--policy.training_stage=planner",
+                       "--steps=5", "--save_freq=5", "--policy.subgoal_interval=3", "--policy.num_subgoals=4")
+    assert set(logged_losses(output)) == {2}
+    from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
+
+    before, after = HDFlowPolicy.from_pretrained(ckpt), HDFlowPolicy.from_pretrained(checkpoint(out))
+    assert not before.planners_trained and after.planners_trained
+    for key, value in before.world_model.state_dict().items():
+        assert torch.equal(value, after.world_model.state_dict()[key]), key
+    assert after.low_level.segment_length == 3 and after.projector.max_subgoals == 4
+
+
 def test_resume_continues_in_the_planner_stage(point_dataset, two_stage_run):
     out = two_stage_run[0]
     config_path = checkpoint(out, "000020") / "train_config.json"
