@@ -4,16 +4,19 @@ Two measures on a checkpoint (stage 1 is enough):
 
 1. Fit on the training data: R^2 of IDM(z_t, z_{t+1}) per action dimension over the filtered latents of
    the dataset's successful episodes, and the decoder's reconstruction error per observation feature.
-2. Oracle-plan tracking in the simulator: for each seed the scripted expert is run once and its
-   filtered latents z*_t are kept; then the same seed is replayed with a_t = IDM(z_t, z*_{t+1}) (z_t the
-   policy's own filtered latent), which is what the MPC loop does along a perfect plan. Reported: phases
-   completed, and how far the end effector and the first part are from the expert's at a few times.
+2. Oracle-plan tracking in the simulator, a_t = IDM(z_t, z*_{t+1}) with z_t the policy's own filtered latent,
+   which is what the MPC loop does along a perfect plan. Two oracles (--plan):
+   "expert": the scripted expert is run once on the seed and its filtered latents z*_t are kept, then the
+   seed is replayed following them in time; "nearest": at every step z*_{t+1} is the next latent of the
+   demonstration frame (successful episodes of the dataset) nearest to z_t, a perfect planner re-planned
+   at every step from wherever the robot is. Reported: phases completed, and (expert oracle) how far the
+   end effector and the first part are from the expert's at a few times.
 
 A policy cannot execute better than its IDM tracks a perfect plan, so this separates world-model/IDM
 problems from planner problems. Results go to benchmarks/results/idm_tracking.md (appended per run).
 
 Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
-           --dataset-root <dataset> [--seeds 3] [--task one_leg] [--randomness low] [--label text]
+           --dataset-root <dataset> [--plan expert|nearest] [--seeds 3] [--max-steps 400] [--label text]
 """
 
 import argparse
@@ -41,13 +44,14 @@ def fit_on_dataset(policy, root: str) -> dict:
     frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
     successful = episode_success_table(meta, cfg.success_key)
     obs_keys = list(cfg.world_model_input_features)
-    preds, actions, errors = [], [], {k: [] for k in obs_keys}
+    preds, actions, errors, demo_latents = [], [], {k: [] for k in obs_keys}, []
     for ep in range(meta.total_episodes):
         start, end = int(meta.episodes[ep]["dataset_from_index"]), int(meta.episodes[ep]["dataset_to_index"])
         if not successful[ep]:
             continue
         episode = frames.episode(start, end)
         latents = wm.latent(wm.observe({k: episode[k][None] for k in obs_keys}, episode["action"][None]))[0]
+        demo_latents.append(latents)
         preds.append(wm.inverse_dynamics(latents[:-1], latents[1:]))
         actions.append(episode["action"][:-1])
         decoded = wm.decode(latents)
@@ -56,7 +60,21 @@ def fit_on_dataset(policy, root: str) -> dict:
     pred, target = torch.cat(preds), torch.cat(actions)
     r2 = 1 - (pred - target).pow(2).mean(0) / target.var(0).clamp(min=1e-12)
     return {"idm_r2": [round(float(x), 3) for x in r2],
-            "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}
+            "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}, demo_latents
+
+
+class NearestDemonstration:
+    """z*_{t+1} = the next latent of the demonstration frame nearest to z (distance per dimension scaled by
+    the frames' spread, so that no latent dimension dominates by its units)."""
+
+    def __init__(self, episodes: list[torch.Tensor]):
+        self.frames = torch.cat([e[:-1] for e in episodes])
+        self.next = torch.cat([e[1:] for e in episodes])
+        self.scale = self.frames.std(0).clamp(min=1e-3)
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        d = ((self.frames - z) / self.scale).square().sum(-1)
+        return self.next[d.argmin()][None]
 
 
 def rollout(env, seed, policy, pre, act_fn, max_steps, on_reset=None):
@@ -79,6 +97,16 @@ def rollout(env, seed, policy, pre, act_fn, max_steps, on_reset=None):
         if terminated or truncated:
             break
     return latents, info, trace
+
+
+def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest: NearestDemonstration) -> dict:
+    env = FrankaAssemblyEnv(task=task, randomness=randomness, obs_type="state")
+
+    def idm_towards_nearest(obs, z, t):
+        return post(policy.world_model.inverse_dynamics(z, nearest(z))).numpy()[0]
+
+    _, info, _ = rollout(env, seed, policy, pre, idm_towards_nearest, max_steps)
+    return {"seed": seed, "phases": int(info["phases_completed"]), "success": bool(info["is_success"])}
 
 
 def track(policy, pre, post, task, randomness, seed, max_steps) -> dict:
@@ -108,6 +136,11 @@ def markdown(result: dict, info: dict) -> str:
                  f"{result['task']} / {result['randomness']}\n")
     lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
     lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
+    if result["plan"] == "nearest":
+        lines.append("Oracle: the next latent of the nearest demonstration frame, chosen again at every step "
+                     f"(episodes of up to {result['max_steps']} steps).\n\n| seed | phases | success |\n| --- | --- | --- |\n")
+        lines += [f"| {row['seed']} | {row['phases']} | {row['success']} |\n" for row in result["tracking"]]
+        return "".join(lines) + "\n"
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
                  "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
     for row in result["tracking"]:
@@ -124,6 +157,8 @@ def main() -> None:
     p.add_argument("--randomness", default="low")
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--plan", choices=("expert", "nearest"), default="expert",
+                   help="the oracle plan: the expert's latents in time, or the nearest demonstration frame's next latent")
     p.add_argument("--label", default="")
     args = p.parse_args()
     torch.manual_seed(0)
@@ -132,11 +167,16 @@ def main() -> None:
     info = machine_info()
     result = {"label": args.label or args.checkpoint, "command": command_line(), "date": now(),
               "checkpoint": args.checkpoint, "dataset": args.dataset_root, "task": args.task,
-              "randomness": args.randomness, "fit": fit_on_dataset(policy, args.dataset_root)}
+              "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps}
+    result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
+    nearest = NearestDemonstration(demo_latents)
     print("fit:", json.dumps(result["fit"]), flush=True)
     result["tracking"] = []
     for seed in range(10_000, 10_000 + args.seeds):
-        row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps)
+        if args.plan == "nearest":
+            row = track_nearest(policy, pre, post, args.task, args.randomness, seed, args.max_steps, nearest)
+        else:
+            row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps)
         print(json.dumps(row), flush=True)
         result["tracking"].append(row)
     append_result(MD_PATH, markdown(result, info))
