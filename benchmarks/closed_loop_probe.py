@@ -2,8 +2,9 @@
 
 Runs the policy's own MPC loop (`select_action`, as lerobot-eval does) on env seeds 10000.. and reports
 per episode: phases completed, success, how far the hand has tilted from upright (the swing of its
-orientation away from the vertical axis) and turned about it (yaw) at a few times, and how far the first
-part has moved from where it started. A hand that tilts or spins leaves the demonstrations' states, where
+orientation away from the vertical axis) and turned about it (yaw) at a few times, how far the first
+part has moved from where it started, and the filter error: how far the TCP position decoded from the
+policy's filtered latent is from the observed one (what the planners and the IDM take as the robot's state). A hand that tilts or spins leaves the demonstrations' states, where
 plans and IDM readings are no longer trained (benchmarks/results/planner_fit.md): these columns show when.
 Appends one section to benchmarks/results/closed_loop_probe.md.
 
@@ -45,19 +46,29 @@ def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
     return math.degrees(tilt), math.degrees(yaw)
 
 
+def state_statistics(pre) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) the preprocessor normalises observation.state with (floored as the policy floors them)."""
+    stats = next(step.stats for step in pre.steps if getattr(step, "stats", None))["observation.state"]
+    return torch.as_tensor(stats["mean"]).float(), torch.as_tensor(stats["std"]).float()
+
+
 @torch.no_grad()
 def run_episode(policy, pre, post, env, seed: int, max_steps: int) -> dict:
     obs, _ = env.reset(seed=seed)
     policy.reset()
     torch.manual_seed(seed)
     part_start = obs["environment_state"][:3].copy()
-    rows, info, tilts = {}, {}, []
+    rows, info, tilts, filter_errors = {}, {}, [], {}
+    mean, std = state_statistics(pre)
     for step in range(1, max_steps + 1):
         batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
                      "observation.environment_state": torch.as_tensor(obs["environment_state"],
                                                                       dtype=torch.float32)[None],
                      "task": [env.task_description]})
         action = post(policy.select_action(batch))[0].numpy()
+        if step in REPORT_TIMES:  # the TCP position is observation.state[:3]
+            believed = policy.world_model.decode(policy._latent)["observation.state"][0] * std + mean
+            filter_errors[step] = round(100 * float(np.linalg.norm(believed[:3].numpy() - obs["agent_pos"][:3])), 1)
         obs, _, terminated, truncated, info = env.step(action)
         tilt, yaw = tilt_and_yaw_deg(obs["agent_pos"][3:7])
         tilts.append(tilt)
@@ -68,7 +79,7 @@ def run_episode(policy, pre, post, env, seed: int, max_steps: int) -> dict:
     moved = 100 * float(np.linalg.norm(obs["environment_state"][:3] - part_start))
     return {"seed": seed, "steps": step, "phases": int(info.get("phases_completed", 0)),
             "success": bool(info.get("is_success", False)), "max_tilt_deg": round(max(tilts)),
-            "tilt_yaw_deg": rows, "part_moved_cm": round(moved, 1)}
+            "tilt_yaw_deg": rows, "part_moved_cm": round(moved, 1), "filter_error_cm": filter_errors}
 
 
 def main() -> None:
@@ -101,12 +112,13 @@ def main() -> None:
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps; "
              f"inference overrides: {', '.join(args.inference) or 'none'}; {projection}\n\n",
-             ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) |\n"
-              "| --- | --- | --- | --- | --- | --- |\n")]
+             ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) "
+              "| filter error (cm) at step |\n| --- | --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:
         at = ", ".join(f"{t}: {tilt}/{yaw}" for t, (tilt, yaw) in e["tilt_yaw_deg"].items())
+        errors = ", ".join(f"{t}: {err}" for t, err in e["filter_error_cm"].items())
         lines.append(f"| {e['seed']} | {e['phases']} | {e['success']} | {e['max_tilt_deg']} | {at} | "
-                     f"{e['part_moved_cm']} |\n")
+                     f"{e['part_moved_cm']} | {errors} |\n")
     append_result(MD_PATH, "".join(lines) + "\n")
 
 
