@@ -12,6 +12,9 @@ Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/las
            [--seeds 3] [--task one_leg] [--randomness low] [--max-steps N] [--label text]
            [--inference NAME=VALUE ...]   (an inference setting of HDFlowConfig, e.g. segment_replan_interval=1 or ode_solver='"euler"')
            [--without-projection]         (the high level samples without manifold projection, the paper's ablation)
+           [--hold-orientation-steps N]   (diagnostic: for the first N steps the actions' rotation is replaced by the
+                                           identity, so the hand cannot turn; it is not what the policy does,
+                                           and an action-conditioned filter still sees the policy's own action)
 """
 
 import argparse
@@ -31,6 +34,7 @@ from sim_envs.tasks.base import without_twist
 
 MD_PATH = RESULTS_DIR / "closed_loop_probe.md"
 REPORT_TIMES = (25, 50, 100, 200, 400)
+IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0)  # the action's delta quaternion (w, x, y, z) that keeps the orientation
 # HDFlowConfig fields that only shape inference (Algorithm 2's MPC loop and the samplers' solvers and guidance),
 # not the weights: overriding them needs no retraining.
 INFERENCE_SETTINGS = ("replan_interval", "subgoal_reached_distance", "plan_drift_distance", "segment_replan_interval",
@@ -53,7 +57,7 @@ def state_statistics(pre) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 @torch.no_grad()
-def run_episode(policy, pre, post, env, seed: int, max_steps: int) -> dict:
+def run_episode(policy, pre, post, env, seed: int, max_steps: int, hold_orientation_steps: int = 0) -> dict:
     obs, _ = env.reset(seed=seed)
     policy.reset()
     torch.manual_seed(seed)
@@ -69,6 +73,8 @@ def run_episode(policy, pre, post, env, seed: int, max_steps: int) -> dict:
         if step in REPORT_TIMES:  # the TCP position is observation.state[:3]
             believed = policy.world_model.decode(policy._latent)["observation.state"][0] * std + mean
             filter_errors[step] = round(100 * float(np.linalg.norm(believed[:3].numpy() - obs["agent_pos"][:3])), 1)
+        if step <= hold_orientation_steps:
+            action[3:7] = IDENTITY_ROTATION
         obs, _, terminated, truncated, info = env.step(action)
         tilt, yaw = tilt_and_yaw_deg(obs["agent_pos"][3:7])
         tilts.append(tilt)
@@ -90,6 +96,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the task's episode limit")
     p.add_argument("--label", default="")
+    p.add_argument("--hold-orientation-steps", type=int, default=0,
+                   help="diagnostic: the first N actions keep the hand's orientation (their rotation is the identity)")
     p.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
                    help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
     add_projection_switch(p)
@@ -108,10 +116,13 @@ def main() -> None:
     pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
     env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
     max_steps = args.max_steps or env.assembly.max_episode_steps
-    episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps) for i in range(args.seeds)]
+    episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps, args.hold_orientation_steps)
+                for i in range(args.seeds)]
+    held = (f"; diagnostic: the rotation of the first {args.hold_orientation_steps} actions replaced by the identity"
+            if args.hold_orientation_steps else "")
     lines = [header(f"Closed-loop probe: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, up to {max_steps} steps; "
-             f"inference overrides: {', '.join(args.inference) or 'none'}; {projection}\n\n",
+             f"inference overrides: {', '.join(args.inference) or 'none'}; {projection}{held}\n\n",
              ("| seed | phases | success | max tilt (deg) | tilt / yaw (deg) at step | first part moved (cm) "
               "| filter error (cm) at step |\n| --- | --- | --- | --- | --- | --- | --- |\n")]
     for e in episodes:
