@@ -4,8 +4,9 @@ Runs the policy's own MPC loop (`select_action`, as lerobot-eval does) on env se
 per episode: phases completed, success, how far the hand has tilted from upright (the swing of its
 orientation away from the vertical axis) and turned about it (yaw) at a few times, how far the first
 part has moved from where it started, and the filter error: how far the TCP position decoded from the
-policy's filtered latent is from the observed one (what the planners and the IDM take as the robot's state). A hand that tilts or spins leaves the demonstrations' states, where
-plans and IDM readings are no longer trained (benchmarks/results/planner_fit.md): these columns show when.
+policy's filtered latent is from the observed one (what the planners and the IDM take as the robot's state).
+A hand that tilts or spins leaves the demonstrations' states, where plans and IDM readings are no longer
+trained (benchmarks/results/planner_fit.md): these columns show when.
 Appends one section to benchmarks/results/closed_loop_probe.md.
 
 Usage: python benchmarks/closed_loop_probe.py --checkpoint <run>/checkpoints/last/pretrained_model

@@ -47,8 +47,9 @@ class HDFlowConfig(PreTrainedConfig):
     ``"world_model"`` / ``"planner"`` train one stage only (the latter on a stage-1 checkpoint given with
     ``--policy.path``; its batches come from the static latent dataset, so LeRobot then loads single frames
     instead of stage-1 windows; from a checkpoint whose planners were never trained only the world model is
-    loaded, so the planner settings, e.g. ``subgoal_interval`` and ``num_subgoals``, may differ from it). Stage-1 windows are ``sequence_length`` frames plus one far-future frame
-    (``goal_offset``, clamped by LeRobot to the episode's last frame: the goal observation). The static
+    loaded, so the planner settings, e.g. ``subgoal_interval`` and ``num_subgoals``, may differ from it).
+    Stage-1 windows are ``sequence_length`` frames plus one far-future frame (``goal_offset``, clamped by
+    LeRobot to the episode's last frame: the goal observation). The static
     dataset is built from all episodes of the training dataset (``--dataset.episodes`` is not seen by the
     policy). ``goal_tasks`` is filled in by stage 2 (the tasks whose goal latents the checkpoint holds).
 
