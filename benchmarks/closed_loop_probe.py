@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 import torch
-from sim_bench_utils import (RESULTS_DIR, add_projection_switch, append_result, apply_projection_switch,
-                             command_line, header, machine_info, now)
+from sim_bench_utils import (RESULTS_DIR, TCP, add_projection_switch, append_result, apply_projection_switch,
+                             command_line, decoded_tcp, header, machine_info, now)
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
@@ -71,9 +71,9 @@ def run_episode(policy, pre, post, env, seed: int, max_steps: int, hold_orientat
                                                                       dtype=torch.float32)[None],
                      "task": [env.task_description]})
         action = post(policy.select_action(batch))[0].numpy()
-        if step in REPORT_TIMES:  # the TCP position is observation.state[:3]
-            believed = policy.world_model.decode(policy._latent)["observation.state"][0] * std + mean
-            filter_errors[step] = round(100 * float(np.linalg.norm(believed[:3].numpy() - obs["agent_pos"][:3])), 1)
+        if step in REPORT_TIMES:
+            believed = decoded_tcp(policy, policy._latent, std, mean)[0].numpy()
+            filter_errors[step] = round(100 * float(np.linalg.norm(believed - obs["agent_pos"][TCP])), 1)
         if step <= hold_orientation_steps:
             action[3:7] = IDENTITY_ROTATION
         obs, _, terminated, truncated, info = env.step(action)

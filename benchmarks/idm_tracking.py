@@ -169,7 +169,7 @@ def main() -> None:
               "checkpoint": args.checkpoint, "dataset": args.dataset_root, "task": args.task,
               "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps}
     result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
-    nearest = NearestDemonstration(demo_latents)
+    nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
     print("fit:", json.dumps(result["fit"]), flush=True)
     result["tracking"] = []
     for seed in range(10_000, 10_000 + args.seeds):

@@ -24,8 +24,8 @@ import argparse
 
 import torch
 from torch import Tensor
-from sim_bench_utils import (RESULTS_DIR, add_projection_switch, append_result, apply_projection_switch,
-                             command_line, header, machine_info, now)
+from sim_bench_utils import (RESULTS_DIR, TCP, add_projection_switch, append_result, apply_projection_switch,
+                             command_line, decoded_tcp, header, machine_info, now)
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
@@ -33,7 +33,6 @@ from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 from lerobot_hdflow.processor_hdflow import make_hdflow_pre_post_processors, normalization_stats
 
 MD_PATH = RESULTS_DIR / "planner_fit.md"
-TCP = slice(0, 3)  # observation.state[:3]: the TCP position
 ACTION_POSITION = slice(0, 3)  # action[:3]: the TCP's position step
 ACTION_ROTATION = slice(3, 7)  # action[3:7]: the TCP's delta quaternion (w x y z), normalised by the env
 
@@ -55,10 +54,6 @@ def successful_episodes(policy, meta) -> tuple[list[dict[str, Tensor]], Tensor, 
         tcp = episode["observation.state"][:, TCP] * std[TCP] + mean[TCP]
         episodes.append({"latents": latents, "tcp": tcp, "actions": episode["action"]})
     return episodes, std, mean
-
-
-def decoded_tcp(policy, latents: Tensor, std: Tensor, mean: Tensor) -> Tensor:
-    return policy.world_model.decode(latents)["observation.state"][..., TCP] * std[TCP] + mean[TCP]
 
 
 def rms(x: Tensor) -> Tensor:

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from sim_envs.provenance import machine_info  # noqa: F401  (the benchmarks import it from here)
 
+TCP = slice(0, 3)  # observation.state[:3]: the TCP position
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
@@ -51,3 +53,8 @@ def apply_projection_switch(policy, args: argparse.Namespace) -> str:
         policy.projector = None
         return "manifold projection off (--without-projection)"
     return "manifold projection as configured"
+
+
+def decoded_tcp(policy, latents, std, mean):
+    """TCP positions (m) decoded from latents (..., D), given observation.state's normalisation std and mean."""
+    return policy.world_model.decode(latents)["observation.state"][..., TCP] * std[TCP] + mean[TCP]
