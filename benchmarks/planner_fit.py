@@ -101,13 +101,14 @@ def fit_errors(policy, episodes: list[dict], std: Tensor, mean: Tensor, starts: 
             "latent RMS error (standardised units)": rms(to_planner(planned) - to_planner(true_latents)),
         }
 
+    nets = policy.planning_networks()  # what inference plans with (the EMA weights where the checkpoint has them)
     if policy.high_level is not None:
-        subgoals = to_planner.inverse(policy.high_level.sample(
-            to_planner(z0), to_planner(goal), energy_model=policy.energy_model,
+        subgoals = to_planner.inverse(nets["high_level"].sample(
+            to_planner(z0), to_planner(goal), energy_model=nets.get("energy_model"),
             ebm_scale=cfg.ebm_guidance_scale, projector=policy.projector))
         report("high level: sampled subgoals", subgoals, sub_true, sub_tcp)
         report("high level baseline: z_t0 held", z0[:, None].expand_as(sub_true), sub_true, sub_tcp)
-    segment = to_planner.inverse(policy.low_level.sample(to_planner(z0), to_planner(seg_true[:, -1])))
+    segment = to_planner.inverse(nets["low_level"].sample(to_planner(z0), to_planner(seg_true[:, -1])))
     report("low level: segment to the true z_{t0+H}", segment, seg_true, seg_tcp)
     u = torch.arange(1, h + 1, dtype=z0.dtype)[None, :, None] / h
     report("low level baseline: straight line", z0[:, None] + u * (seg_true[:, -1:] - z0[:, None]), seg_true, seg_tcp)

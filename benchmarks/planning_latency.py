@@ -113,11 +113,12 @@ class CallRecorder:
 
     def __init__(self, policy: HDFlowPolicy):
         self.calls: list[tuple[str, object, tuple, dict, bool]] = []
-        nets = {"low": policy.low_level.denoiser}
-        if policy.high_level is not None:
-            nets["high"] = policy.high_level.denoiser
-        if policy.energy_model is not None:
-            nets["energy"] = policy.energy_model
+        planning = policy.planning_networks()  # the networks inference plans with
+        nets = {"low": planning["low_level"].denoiser}
+        if "high_level" in planning:
+            nets["high"] = planning["high_level"].denoiser
+        if "energy_model" in planning:
+            nets["energy"] = planning["energy_model"]
         self.handles = [net.register_forward_pre_hook(self._recorder(name, net), with_kwargs=True)
                         for name, net in nets.items()]
         # (Library versions before the precomputed conditioning have no `condition`: A/B runs against them.)

@@ -198,6 +198,10 @@ class HDFlowConfig(PreTrainedConfig):
     # The planners and the energy model work on latents standardised per dimension with the static latent
     # dataset's statistics (latent_dataset.LatentStandardizer; the paper does not say); false: raw latents.
     standardize_planner_latents: bool = True
+    # Inference plans with an exponential moving average of the stage-2 networks' weights, updated after every stage-2
+    # step with decay min(planner_ema_decay, n / (n + 10)) at its n-th update (weight_average.py); 0: the live
+    # weights. The paper does not say; diffusion planners usually sample with an EMA (Diffuser: 0.995).
+    planner_ema_decay: float = 0.999
     lambda_hl: float = 1.0
     lambda_ll: float = 1.0
     lambda_ebm: float = 0.1
@@ -273,6 +277,9 @@ class HDFlowConfig(PreTrainedConfig):
             )
         if not 0 <= self.cfg_dropout < 1:
             raise ValueError(f"`cfg_dropout` must be in [0, 1), got {self.cfg_dropout}.")
+        if not 0 <= self.planner_ema_decay < 1:
+            raise ValueError(f"`planner_ema_decay` must be in [0, 1) (0: plan with the live weights), got "
+                             f"{self.planner_ema_decay}.")
         if not 0 < self.manifold_variance <= 1:
             raise ValueError(f"`manifold_variance` must be in (0, 1], got {self.manifold_variance}.")
         if not 0 <= self.unimix < 1:

@@ -26,7 +26,7 @@ from importlib.resources import files
 import torch
 from huggingface_hub import ModelCard, ModelCardData
 from safetensors.torch import load_file as load_safetensors_file
-from torch import Tensor
+from torch import Tensor, nn
 
 from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
 from lerobot.utils.constants import ACTION
@@ -46,13 +46,16 @@ from .latent_dataset import (
 )
 from .low_level_planner import LowLevelPlanner
 from .manifold_projection import ManifoldProjector
+from .weight_average import WeightAverage
 from .world_model import WorldModel
 
 logger = logging.getLogger(__name__)
 
 STAGE_WORLD_MODEL, STAGE_PLANNER = 1, 2
 # State-dict entries that stage 2 fits (planners, energy model, latent standardiser, manifold bank, goal latents).
-STAGE_2_STATE_PREFIXES = ("high_level.", "low_level.", "energy_model.", "planner_latents.", "projector.", "task_goals")
+STAGE_2_STATE_PREFIXES = ("high_level.", "low_level.", "energy_model.", "planner_ema.", "planner_latents.", "projector.",
+                          "task_goals")
+PLANNER_EMA_PREFIX = "planner_ema."
 # True while `HDFlowPolicy.from_pretrained` constructs a policy whose weights it loads from a checkpoint next.
 _LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("hdflow_loading_checkpoint", default=False)
 
@@ -153,6 +156,10 @@ class HDFlowPolicy(PreTrainedPolicy):
                 latent_dim, config.ebm_num_layers, config.ebm_num_heads, config.ebm_hidden_dim,
                 max_subgoals=config.plan_length,
             )
+        # The weights the policy plans with: an EMA of the stage-2 networks (None: their live weights).
+        self.planner_ema = None
+        if config.planner_ema_decay > 0:
+            self.planner_ema = WeightAverage(self.stage2_networks(), config.planner_ema_decay)
         # The planners' coordinates (fitted at stage 2; identity before, or when switched off).
         self.planner_latents = LatentStandardizer(latent_dim)
         self.projector = None
@@ -183,19 +190,24 @@ class HDFlowPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file, map_location, strict):
-        """LeRobot's weight loading, except for stage 2 on a stage-1 checkpoint: its planners were never trained
-        (no goal latents yet), so only the world model's weights are taken and the planners stay as this config
-        builds them. Stage-2 variants (subgoal interval or count, planner sizes) then share one world model."""
-        if model.config.training_stage != "planner" or model.planners_trained:
-            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        """LeRobot's weight loading, except for two kinds of checkpoint whose state lacks entries of this policy:
+        stage 2 on a stage-1 checkpoint, whose planners were never trained (no goal latents yet), takes only the
+        world model's weights and the planners stay as this config builds them (stage-2 variants, e.g. another
+        subgoal interval or count, then share one world model); a checkpoint saved before the planners' EMA
+        existed loads without it and plans with its live weights until stage 2 updates the average."""
         stored = load_safetensors_file(model_file, device=resolve_safetensors_device(map_location))
-        kept = {k: v for k, v in stored.items() if not k.startswith(STAGE_2_STATE_PREFIXES)}
-        missing, unexpected = model.load_state_dict(kept, strict=False)
-        missing = [k for k in missing if not k.startswith(STAGE_2_STATE_PREFIXES)]
+        if model.config.training_stage == "planner" and not model.planners_trained:
+            stored = {k: v for k, v in stored.items() if not k.startswith(STAGE_2_STATE_PREFIXES)}
+            may_miss = STAGE_2_STATE_PREFIXES
+        elif model.planner_ema is not None and not any(k.startswith(PLANNER_EMA_PREFIX) for k in stored):
+            may_miss = (PLANNER_EMA_PREFIX,)
+        else:
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        missing, unexpected = model.load_state_dict(stored, strict=False)
+        missing = [k for k in missing if not k.startswith(may_miss)]
         if missing or unexpected:
-            raise ValueError(f"{model_file} is not a stage-1 checkpoint of this policy's world model: missing "
-                             f"{missing[:5]}, unexpected {unexpected[:5]}. Stage-1 settings (sizes, inputs) must "
-                             "match the checkpoint's.")
+            raise ValueError(f"{model_file} is not a checkpoint of this policy: missing {missing[:5]}, unexpected "
+                             f"{unexpected[:5]}. Stage-1 settings (sizes, inputs) must match the checkpoint's.")
         return model
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -216,7 +228,19 @@ class HDFlowPolicy(PreTrainedPolicy):
 
     def update(self) -> None:
         """Called by lerobot-train after every optimiser step."""
+        if self.planner_ema is not None and self.stage == STAGE_PLANNER and self._latent_data is not None:
+            self.planner_ema.update(self.stage2_networks())
         self.training_step += 1
+
+    def stage2_networks(self) -> dict[str, nn.Module]:
+        """The networks stage 2 trains, by name (the high level and the energy model where the variant has them)."""
+        networks = {"high_level": self.high_level, "low_level": self.low_level, "energy_model": self.energy_model}
+        return {name: net for name, net in networks.items() if net is not None}
+
+    def planning_networks(self) -> dict[str, nn.Module]:
+        """The stage-2 networks inference plans with: their EMA once stage 2 has updated it, else the live ones."""
+        live = self.stage2_networks()
+        return live if self.planner_ema is None else self.planner_ema.networks(live)
 
     @property
     def stage(self) -> int:
@@ -456,13 +480,14 @@ class HDFlowPolicy(PreTrainedPolicy):
         start, goal = self.planner_latents(z_start), self.planner_latents(self._goal[rows])
         if not self.planners_trained:
             self._warn_untrained_planners()
+        nets = self.planning_networks()
         if self.high_level is None:
-            segment = self.planner_latents.inverse(self.low_level.sample(start, goal)[:, : self.config.subgoal_interval])
+            segment = self.planner_latents.inverse(nets["low_level"].sample(start, goal)[:, : self.config.subgoal_interval])
         else:
             projector = self.projector if self.planners_trained else None
-            subgoals = self.high_level.sample(start, goal, energy_model=self.energy_model,
-                                              ebm_scale=self.config.ebm_guidance_scale, projector=projector)
-            segment = self.planner_latents.inverse(self.low_level.sample(start, subgoals[:, 0]))
+            subgoals = nets["high_level"].sample(start, goal, energy_model=nets.get("energy_model"),
+                                                 ebm_scale=self.config.ebm_guidance_scale, projector=projector)
+            segment = self.planner_latents.inverse(nets["low_level"].sample(start, subgoals[:, 0]))
         if self._segment is None:
             b, (h, d) = self._latent.shape[0], segment.shape[1:]
             self._segment = segment.new_zeros(b, h, d)
@@ -483,7 +508,7 @@ class HDFlowPolicy(PreTrainedPolicy):
     def _replan_segments(self, rows: Tensor) -> None:
         """Low level only: a new segment from the rows' current latent towards their current first subgoal."""
         z_start, to_planner = self._latent[rows], self.planner_latents
-        segment = self.low_level.sample(to_planner(z_start), to_planner(self._subgoal[rows]))
+        segment = self.planning_networks()["low_level"].sample(to_planner(z_start), to_planner(self._subgoal[rows]))
         self._store_segment(rows, z_start, to_planner.inverse(segment))
 
     def _rows_to_replan_segment(self) -> Tensor:
@@ -588,6 +613,9 @@ class HDFlowPolicy(PreTrainedPolicy):
             "manifold_k": c.manifold_k, "replan_interval": c.effective_replan_interval,
             "diffusion_steps": f"{c.num_train_timesteps} / {c.num_inference_steps}",
             "ode": f"{c.ode_solver}, {c.ode_steps} steps", "goal_tasks": c.goal_tasks, "success_key": c.success_key,
+            "planner_weights": (f"EMA (decay up to {c.planner_ema_decay}) over {int(self.planner_ema.num_updates)} "
+                                "stage-2 steps" if self.planner_ema is not None and self.planner_ema.ready
+                                else "live (no EMA)"),
         }
         template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
         # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub

@@ -110,6 +110,7 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"num_inference_steps": 2000}, "num_inference_steps"),
         ({"sequence_length": 1}, "sequence_length"),
         ({"prediction_type": "v_prediction"}, "prediction_type"),
+        ({"planner_ema_decay": 1.0}, "planner_ema_decay"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -252,9 +253,10 @@ def test_segment_replanning_calls_the_low_level_only_and_starts_from_the_current
     monkeypatch.setattr(policy.config, "segment_replan_interval", 2)
     policy.reset()
     high, low = [], []
-    hl_sample, ll_sample = policy.high_level.sample, policy.low_level.sample
-    monkeypatch.setattr(policy.high_level, "sample", lambda *a, **k: (high.append(1), hl_sample(*a, **k))[1])
-    monkeypatch.setattr(policy.low_level, "sample",
+    nets = policy.planning_networks()
+    hl_sample, ll_sample = nets["high_level"].sample, nets["low_level"].sample
+    monkeypatch.setattr(nets["high_level"], "sample", lambda *a, **k: (high.append(1), hl_sample(*a, **k))[1])
+    monkeypatch.setattr(nets["low_level"], "sample",
                         lambda z_start, z_end, **k: (low.append((z_start.clone(), z_end.clone())),
                                                      ll_sample(z_start, z_end, **k))[1])
     obs = pre(observation(point_dataset, batch_size=2))
@@ -279,13 +281,14 @@ def test_planners_work_on_standardised_latents(point_dataset, trained, monkeypat
     torch.testing.assert_close(policy.planner_latents.std, data.latents.std(0).clamp(min=1e-3))
     assert not torch.allclose(policy.planner_latents.std, torch.ones_like(policy.planner_latents.std))
     seen = {}
-    ll_sample = policy.low_level.sample
+    low_level = policy.planning_networks()["low_level"]
+    ll_sample = low_level.sample
 
     def record(z_start, z_end, **kwargs):
         seen["start"], seen["out"] = z_start.clone(), ll_sample(z_start, z_end, **kwargs)
         return seen["out"]
 
-    monkeypatch.setattr(policy.low_level, "sample", record)
+    monkeypatch.setattr(low_level, "sample", record)
     policy.reset()
     policy.select_action(pre(observation(point_dataset, batch_size=2)))
     torch.testing.assert_close(seen["start"], (policy._latent - policy.planner_latents.mean) / policy.planner_latents.std)
@@ -318,10 +321,55 @@ def test_save_and_load_round_trip_bit_exactly(point_dataset, trained, tmp_path):
     assert torch.equal(actions[0], actions[1])
 
 
+def test_planning_uses_the_ema_of_the_stage_two_steps_only(trained):
+    """3 world-model steps, then 3 planner steps: the average saw the planner steps alone (its first update copied
+    the live weights, so it never holds the random initialisation) and inference plans with it."""
+    policy = trained[0]
+    ema = policy.planner_ema
+    assert int(ema.num_updates) == 3
+    nets, live = policy.planning_networks(), policy.stage2_networks()
+    assert set(nets) == {"high_level", "low_level", "energy_model"}
+    for name, net in nets.items():
+        assert net is ema.averaged[name] and net is not live[name]
+        assert not any(p.requires_grad for p in net.parameters())
+        averaged, current = torch.cat([p.flatten() for p in net.parameters()]), torch.cat(
+            [p.flatten() for p in live[name].parameters()])
+        assert not torch.equal(averaged, current)  # lags the live weights (decays 0, 1/11, 2/12)
+
+
+def test_planner_ema_off_plans_with_the_live_weights(point_dataset):
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(point_dataset, planner_ema_decay=0.0)
+    train_steps(policy, pre, training_batches(point_dataset, policy.config), 4)
+    assert policy.planner_ema is None
+    assert not any(k.startswith("planner_ema.") for k in policy.state_dict())
+    assert all(net is policy.stage2_networks()[name] for name, net in policy.planning_networks().items())
+
+
+def test_checkpoint_saved_before_the_planner_ema_loads_and_plans_with_its_live_weights(point_dataset, trained,
+                                                                                        tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    policy, pre, _, _ = trained
+    policy.save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    save_file({k: v for k, v in load_file(weights).items() if not k.startswith("planner_ema.")}, weights)
+    loaded = HDFlowPolicy.from_pretrained(tmp_path)
+    assert not loaded.planner_ema.ready
+    assert all(net is loaded.stage2_networks()[name] for name, net in loaded.planning_networks().items())
+    for key, value in policy.state_dict().items():
+        if not key.startswith("planner_ema."):
+            assert torch.equal(value, loaded.state_dict()[key]), key
+    save_file({k: v for k, v in load_file(weights).items() if not k.startswith("low_level.")}, weights)
+    with pytest.raises(ValueError, match="missing.*low_level"):
+        HDFlowPolicy.from_pretrained(tmp_path)
+
+
 def test_model_card_describes_hdflow(trained):
     card = trained[0].generate_model_card("local/point", "hdflow", None, None)
     text = str(card)
     assert "HDFlow" in text and "rectified" in text.lower() and "--policy.path" in text
+    assert "EMA (decay up to 0.999) over 3 stage-2 steps" in text
 
 
 @pytest.mark.parametrize(("option", "value"), [("subgoal_reached_distance", 1e6), ("plan_drift_distance", 1e-9)])
