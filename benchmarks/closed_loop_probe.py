@@ -51,10 +51,37 @@ def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
     return math.degrees(tilt), math.degrees(yaw)
 
 
-def state_statistics(pre) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mean, std) the preprocessor normalises observation.state with (floored as the policy floors them)."""
-    stats = next(step.stats for step in pre.steps if getattr(step, "stats", None))["observation.state"]
+def state_statistics(pre, key: str = "observation.state") -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) the preprocessor normalises `key` with (floored as the policy floors them)."""
+    stats = next(step.stats for step in pre.steps if getattr(step, "stats", None))[key]
     return torch.as_tensor(stats["mean"]).float(), torch.as_tensor(stats["std"]).float()
+
+
+def add_inference_overrides(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
+                        help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
+
+
+def load_policy(checkpoint: str, inference: list[str]):
+    """(policy in eval mode, preprocessor, postprocessor) of a checkpoint, with inference settings overridden."""
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    for setting in inference:
+        name, _, value = setting.partition("=")
+        if name not in INFERENCE_SETTINGS:
+            raise SystemExit(f"--inference {setting!r}: not an inference setting; valid: {sorted(INFERENCE_SETTINGS)}")
+        setattr(config, name, json.loads(value))
+    # The config's own checks (e.g. segment_replan_interval < replan_interval) on the overridden values.
+    config.__post_init__()
+    policy = HDFlowPolicy.from_pretrained(checkpoint, config=config).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=checkpoint)
+    return policy, pre, post
+
+
+def observation_batch(pre, obs: dict, task: str) -> dict:
+    """The env's observation as the policy's preprocessed batch of one."""
+    return pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
+                "observation.environment_state": torch.as_tensor(obs["environment_state"], dtype=torch.float32)[None],
+                "task": [task]})
 
 
 @torch.no_grad()
@@ -66,11 +93,7 @@ def run_episode(policy, pre, post, env, seed: int, max_steps: int, hold_orientat
     rows, info, tilts, filter_errors = {}, {}, [], {}
     mean, std = state_statistics(pre)
     for step in range(1, max_steps + 1):
-        batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
-                     "observation.environment_state": torch.as_tensor(obs["environment_state"],
-                                                                      dtype=torch.float32)[None],
-                     "task": [env.task_description]})
-        action = post(policy.select_action(batch))[0].numpy()
+        action = post(policy.select_action(observation_batch(pre, obs, env.task_description)))[0].numpy()
         if step in REPORT_TIMES:
             believed = decoded_tcp(policy, policy._latent, std, mean)[0].numpy()
             filter_errors[step] = round(100 * float(np.linalg.norm(believed - obs["agent_pos"][TCP])), 1)
@@ -99,22 +122,12 @@ def main() -> None:
     p.add_argument("--label", default="")
     p.add_argument("--hold-orientation-steps", type=int, default=0,
                    help="diagnostic: the first N actions keep the hand's orientation (their rotation is the identity)")
-    p.add_argument("--inference", action="append", default=[], metavar="NAME=VALUE",
-                   help="override one of the checkpoint's inference settings (VALUE in JSON, e.g. null or 1)")
+    add_inference_overrides(p)
     add_projection_switch(p)
     args = p.parse_args()
     torch.set_num_threads(1)
-    config = PreTrainedConfig.from_pretrained(args.checkpoint)
-    for setting in args.inference:
-        name, _, value = setting.partition("=")
-        if name not in INFERENCE_SETTINGS:
-            raise SystemExit(f"--inference {setting!r}: not an inference setting; valid: {sorted(INFERENCE_SETTINGS)}")
-        setattr(config, name, json.loads(value))
-    # The config's own checks (e.g. segment_replan_interval < replan_interval) on the overridden values.
-    config.__post_init__()
-    policy = HDFlowPolicy.from_pretrained(args.checkpoint, config=config).eval()
+    policy, pre, post = load_policy(args.checkpoint, args.inference)
     projection = apply_projection_switch(policy, args)
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
     env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
     max_steps = args.max_steps or env.assembly.max_episode_steps
     episodes = [run_episode(policy, pre, post, env, 10_000 + i, max_steps, args.hold_orientation_steps)
