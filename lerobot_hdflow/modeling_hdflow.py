@@ -11,7 +11,8 @@ which lerobot-train calls after each optimiser step), so `--resume=true` continu
 static dataset is (re)built from `dataset_meta` at the first stage-2 forward after a switch or a resume.
 
 Inference (Algorithm 2; paper-notes item 8). `select_action` filters the RSSM with each observation,
-replans when needed (see `HDFlowConfig`), and returns a_t = IDM(z_t, z_{t+1}) along the planned segment.
+replans when needed (see `HDFlowConfig`), and returns a_t = IDM(z_t, z_{t+1}) along the planned segment. The
+planners sample with the EMA of their stage-2 weights (`planning_networks`; weight_average.py).
 The goal latent comes from the observation's goal keys (``observation.goal.*``) when present, else from the
 per-task goal latents stored in the checkpoint (looked up by the batch's ``task`` string).
 """
@@ -198,16 +199,16 @@ class HDFlowPolicy(PreTrainedPolicy):
         stored = load_safetensors_file(model_file, device=resolve_safetensors_device(map_location))
         if model.config.training_stage == "planner" and not model.planners_trained:
             stored = {k: v for k, v in stored.items() if not k.startswith(STAGE_2_STATE_PREFIXES)}
-            may_miss = STAGE_2_STATE_PREFIXES
+            may_miss, expected = STAGE_2_STATE_PREFIXES, "a stage-1 checkpoint of this policy's world model"
         elif model.planner_ema is not None and not any(k.startswith(PLANNER_EMA_PREFIX) for k in stored):
-            may_miss = (PLANNER_EMA_PREFIX,)
+            may_miss, expected = (PLANNER_EMA_PREFIX,), "a checkpoint of this policy"
         else:
             return super()._load_as_safetensor(model, model_file, map_location, strict)
         missing, unexpected = model.load_state_dict(stored, strict=False)
         missing = [k for k in missing if not k.startswith(may_miss)]
         if missing or unexpected:
-            raise ValueError(f"{model_file} is not a checkpoint of this policy: missing {missing[:5]}, unexpected "
-                             f"{unexpected[:5]}. Stage-1 settings (sizes, inputs) must match the checkpoint's.")
+            raise ValueError(f"{model_file} is not {expected}: missing {missing[:5]}, unexpected {unexpected[:5]}. "
+                             "Stage-1 settings (sizes, inputs) must match the checkpoint's.")
         return model
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -227,7 +228,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         self._segment_step: Tensor | None = None  # actions executed along each row's current segment (B,)
 
     def update(self) -> None:
-        """Called by lerobot-train after every optimiser step."""
+        """Called by lerobot-train after every optimiser step (advances the step counter and, in stage 2, the EMA)."""
         if self.planner_ema is not None and self.stage == STAGE_PLANNER and self._latent_data is not None:
             self.planner_ema.update(self.stage2_networks())
         self.training_step += 1
@@ -587,6 +588,13 @@ class HDFlowPolicy(PreTrainedPolicy):
             return actions
 
     # ------------------------------------------------------------------ Hub
+    def _planner_weights_description(self) -> str:
+        if self.planner_ema is None:
+            return "live weights (planner_ema_decay=0)"
+        if not self.planner_ema.ready:
+            return "live weights (their EMA starts with stage 2)"
+        return f"EMA (decay up to {self.config.planner_ema_decay}) over {int(self.planner_ema.num_updates)} stage-2 steps"
+
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None
                             ) -> ModelCard:
         """LeRobot's model card, with HDFlow's own template (method, variant, stages, goals)."""
@@ -613,9 +621,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             "manifold_k": c.manifold_k, "replan_interval": c.effective_replan_interval,
             "diffusion_steps": f"{c.num_train_timesteps} / {c.num_inference_steps}",
             "ode": f"{c.ode_solver}, {c.ode_steps} steps", "goal_tasks": c.goal_tasks, "success_key": c.success_key,
-            "planner_weights": (f"EMA (decay up to {c.planner_ema_decay}) over {int(self.planner_ema.num_updates)} "
-                                "stage-2 steps" if self.planner_ema is not None and self.planner_ema.ready
-                                else "live (no EMA)"),
+            "planner_weights": self._planner_weights_description(),
         }
         template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
         # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub

@@ -344,6 +344,7 @@ def test_planner_ema_off_plans_with_the_live_weights(point_dataset):
     assert policy.planner_ema is None
     assert not any(k.startswith("planner_ema.") for k in policy.state_dict())
     assert all(net is policy.stage2_networks()[name] for name, net in policy.planning_networks().items())
+    assert "live weights (planner_ema_decay=0)" in str(policy.generate_model_card("local/point", "hdflow", None, None))
 
 
 def test_checkpoint_saved_before_the_planner_ema_loads_and_plans_with_its_live_weights(point_dataset, trained,
