@@ -260,6 +260,7 @@ def time_training(policy: HDFlowPolicy, batch_sizes: tuple[int, int], iters: int
     episodes, length, d = 16, config.num_subgoals * config.subgoal_interval, policy.world_model.latent_dim
     policy._latent_data = LatentDataset(
         latents=torch.randn(episodes * length, d, generator=generator),
+        actions=torch.rand(episodes * length, ACTION_DIM, generator=generator) * 2 - 1,
         starts=torch.arange(episodes) * length, lengths=torch.full((episodes,), length),
         success=torch.arange(episodes) % 2 == 0, task_index=torch.zeros(episodes, dtype=torch.long),
         goals=torch.randn(episodes, d, generator=generator), energy_goals=torch.randn(episodes, d, generator=generator),

@@ -142,6 +142,13 @@ class HDFlowConfig(PreTrainedConfig):
     idm_num_layers: int = 2
     # "all" transitions (the literal L_IDM) or those of "successful" episodes only (see world_model.py).
     idm_episodes: str = "all"
+    # Stage 2 refits the inverse dynamics model on the frozen latents when > 1: besides the recorded pair
+    # (z_t, z_{t+1}) its targets are points on the straight line to the latent k steps ahead,
+    # z_t + (z_{t+k} - z_t) / k with k ~ U{1..idm_lookahead}, labelled with the recorded a_t (pairs drawn from the
+    # episodes `idm_episodes` names). The low level's planned z_{t+1} is never exactly a recorded next latent; an IDM
+    # fit on recorded pairs alone reads such targets badly (benchmarks/results/closed_loop_probe.md). 1: no refit,
+    # the paper's L_IDM in stage 1 only. At most subgoal_interval (each training start has that many steps after it).
+    idm_lookahead: int = 1
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -247,7 +254,7 @@ class HDFlowConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be one of {valid}, got {value!r} (--policy.{name}=...).")
         positive_ints = (
             "stoch_num_vars", "stoch_num_classes", "deter_dim", "wm_hidden_dim", "embed_dim", "cnn_channels",
-            "dinov2_image_size", "cnn_image_size", "decoder_image_size", "goal_warmup_steps", "sequence_length", "goal_offset", "contrastive_projection_dim", "idm_hidden_dim", "idm_num_layers",
+            "dinov2_image_size", "cnn_image_size", "decoder_image_size", "goal_warmup_steps", "sequence_length", "goal_offset", "contrastive_projection_dim", "idm_hidden_dim", "idm_num_layers", "idm_lookahead",
             "num_subgoals", "subgoal_interval", "planner_num_layers", "planner_num_heads", "planner_hidden_dim",
             "num_train_timesteps", "num_inference_steps", "ebm_num_layers", "ebm_num_heads", "ebm_hidden_dim",
             "manifold_k", "manifold_bank_size", "ode_steps", "ode_max_evals",
@@ -274,6 +281,11 @@ class HDFlowConfig(PreTrainedConfig):
                 f"`goal_offset` ({self.goal_offset}) must be at least `sequence_length` "
                 f"({self.sequence_length}): it indexes a far-future frame that LeRobot clamps to the "
                 "episode's last frame."
+            )
+        if self.idm_lookahead > self.subgoal_interval:
+            raise ValueError(
+                f"`idm_lookahead` ({self.idm_lookahead}) cannot exceed `subgoal_interval` ({self.subgoal_interval}): "
+                "stage 2 draws its IDM targets at most one segment ahead."
             )
         if not 0 <= self.cfg_dropout < 1:
             raise ValueError(f"`cfg_dropout` must be in [0, 1), got {self.cfg_dropout}.")

@@ -2,7 +2,8 @@
 
 Trained jointly with the world model (its MSE loss back-propagates into the latents, which is what
 makes the latent space action-informative, see the paper's L_IDM ablation) and used at inference to
-turn the low-level planner's dense latent segment into executable actions.
+turn the low-level planner's dense latent segment into executable actions. With ``idm_lookahead`` > 1,
+stage 2 refits it on the frozen latents with targets towards latents further ahead (latent_dataset.py).
 """
 
 from __future__ import annotations
@@ -32,6 +33,10 @@ class InverseDynamics(nn.Module):
         """z_t, z_next: (..., latent_dim) -> action (..., action_dim)."""
         return self.net(torch.cat([z_t, z_next], dim=-1))
 
+    def squared_error(self, z_t: Tensor, z_next: Tensor, actions: Tensor) -> Tensor:
+        """Per-pair squared error of the predicted action, averaged over action dimensions (...)."""
+        return (self(z_t, z_next) - actions).pow(2).mean(dim=-1)
+
     def loss(self, latents: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
         """Mean squared error of a_t over transitions (z_t, z_{t+1}) of sequences.
 
@@ -39,8 +44,7 @@ class InverseDynamics(nn.Module):
         valid (B, T) bool: a transition counts only when both of its steps are valid. Returns 0 when
         no transition is valid.
         """
-        pred = self(latents[:, :-1], latents[:, 1:])
-        sq_err = (pred - actions[:, :-1]).pow(2).mean(dim=-1)  # (B, T-1)
+        sq_err = self.squared_error(latents[:, :-1], latents[:, 1:], actions[:, :-1])  # (B, T-1)
         if valid is None:
             return sq_err.mean()
         pair_valid = valid[:, :-1] & valid[:, 1:]

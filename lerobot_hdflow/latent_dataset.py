@@ -16,6 +16,8 @@ planners then train on batches drawn from these latents:
   H latents after a random start s, with context (z_s, z_{s+H}).
 - **Energy pairs**: plans of successful episodes (positives) and of failed episodes (negatives).
 - **Manifold bank**: plans of successful episodes at random starts (fixed seed), for the projection.
+- **Lookahead pairs** (``idm_lookahead`` > 1): (z_t, z_t + (z_{t+k} - z_t) / k) labelled with the recorded
+  (normalised) action a_t, for refitting the inverse dynamics model.
 - **Goals**: z_G of an episode is `world_model.encode_goal` of its goal observation: the
   ``observation.goal.*`` keys of its first frame when the dataset has them, else its final frame. The
   per-task goal latent (used at inference when the environment gives no goal observation) is the
@@ -197,12 +199,13 @@ def medoid(points: Tensor) -> Tensor:
 class LatentDataset:
     """Latents of all kept episodes, concatenated, with per-episode metadata (all on one device).
 
-    latents (N, D); starts, lengths, task_index (E,) long; success (E,) bool; goals (E, D) the episode's
-    z_G; energy_goals (E, D) the goal the energy model is conditioned on; task_goals (num_tasks, D) with
-    task_has_goal (num_tasks,) bool.
+    latents (N, D); actions (N, A) the normalised action taken at each frame; starts, lengths, task_index (E,)
+    long; success (E,) bool; goals (E, D) the episode's z_G; energy_goals (E, D) the goal the energy model is
+    conditioned on; task_goals (num_tasks, D) with task_has_goal (num_tasks,) bool.
     """
 
     latents: Tensor
+    actions: Tensor
     starts: Tensor
     lengths: Tensor
     success: Tensor
@@ -223,9 +226,11 @@ class LatentDataset:
     def num_failed(self) -> int:
         return int((~self.success).sum())
 
-    def _episodes(self, successful: bool, batch_size: int, generator: torch.Generator | None) -> Tensor:
-        """Episodes drawn with probability proportional to their number of start states."""
-        pool = torch.nonzero(self.success == successful).squeeze(1)
+    def _episodes(self, successful: bool | None, batch_size: int, generator: torch.Generator | None) -> Tensor:
+        """Episodes (successful, failed, or None: any) drawn with probability proportional to their number of
+        start states."""
+        keep = torch.ones_like(self.success) if successful is None else self.success == successful
+        pool = torch.nonzero(keep).squeeze(1)
         weights = (self.lengths[pool] - self.segment_length).float()
         pick = torch.multinomial(weights.cpu(), batch_size, replacement=True, generator=generator)
         return pool[pick.to(pool.device)]
@@ -257,6 +262,18 @@ class LatentDataset:
         steps = torch.arange(1, self.segment_length + 1, device=s.device)
         segment = self.latents[s[:, None] + steps]
         return {"segment": segment, "z_start": self.latents[s], "z_end": segment[:, -1]}
+
+    def sample_lookahead_pairs(self, batch_size: int, max_lookahead: int, successful_only: bool,
+                               generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """IDM targets on the straight line towards the latent k ~ U{1..max_lookahead} steps ahead, labelled a_t."""
+        if not 1 <= max_lookahead <= self.segment_length:
+            raise ValueError(f"max_lookahead must be in [1, {self.segment_length}], got {max_lookahead}.")
+        episodes = self._episodes(True if successful_only else None, batch_size, generator)
+        t = self.starts[episodes] + self._starts(episodes, generator)
+        k = torch.randint(1, max_lookahead + 1, (batch_size,), generator=generator).to(t.device)
+        z_t = self.latents[t]
+        step = (self.latents[t + k] - z_t) / k[:, None].to(z_t.dtype)
+        return {"z_t": z_t, "z_target": z_t + step, "action": self.actions[t]}
 
     def manifold_bank(self, size: int, seed: int = 0) -> Tensor:
         """`size` successful plans (at most one per start state) from seeded random starts."""
@@ -329,7 +346,7 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
 
     episodes = dataset_meta.episodes
     flags = dataset.hf_dataset.select_columns([config.success_key, "task_index"]).with_format("torch")
-    latents, starts, lengths, success, tasks, goals = [], [], [], [], [], []
+    latents, actions, starts, lengths, success, tasks, goals = [], [], [], [], [], [], []
     num_frames, skipped = 0, 0
     for ep in range(dataset_meta.total_episodes):
         ep_from, ep_to = int(episodes[ep]["dataset_from_index"]), int(episodes[ep]["dataset_to_index"])
@@ -347,6 +364,7 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
         obs = {k: frames[k][None].to(device) for k in obs_keys}
         states = world_model.observe(obs, frames[ACTION][None].to(device))
         latents.append(world_model.latent(states)[0])
+        actions.append(frames[ACTION].to(device))
         if goal_keys:
             goal_obs = {target: frames[key][:1].to(device) for key, target in goal_keys.items()}
         else:
@@ -399,7 +417,7 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
         logger.warning(f"Dropped {int((~keep).sum())} failed episodes of tasks without any successful episode "
                        "(their goal latent is unknown).")
     data = LatentDataset(
-        latents=torch.cat(latents), starts=torch.tensor(starts, device=device),
+        latents=torch.cat(latents), actions=torch.cat(actions), starts=torch.tensor(starts, device=device),
         lengths=torch.tensor(lengths, device=device), success=success_t, task_index=task_t, goals=goals_t,
         energy_goals=energy_goals, task_goals=task_goals, task_has_goal=task_has_goal,
         plan_length=config.plan_length, plan_stride=config.plan_stride, segment_length=segment_length,
@@ -416,8 +434,9 @@ def build_latent_dataset(world_model, config, dataset_meta, dataset_stats, devic
 def _select_episodes(data: LatentDataset, keep: Tensor) -> LatentDataset:
     """The dataset restricted to the episodes where `keep` is True (latents are left in place)."""
     return LatentDataset(
-        latents=data.latents, starts=data.starts[keep], lengths=data.lengths[keep], success=data.success[keep],
-        task_index=data.task_index[keep], goals=data.goals[keep], energy_goals=data.energy_goals[keep],
+        latents=data.latents, actions=data.actions, starts=data.starts[keep], lengths=data.lengths[keep],
+        success=data.success[keep], task_index=data.task_index[keep], goals=data.goals[keep],
+        energy_goals=data.energy_goals[keep],
         task_goals=data.task_goals, task_has_goal=data.task_has_goal, plan_length=data.plan_length,
         plan_stride=data.plan_stride, segment_length=data.segment_length,
     )

@@ -172,7 +172,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         # Goal latent per task of `config.goal_tasks` (medoid of its successful episodes' goal latents).
         self.register_buffer("task_goals", torch.zeros(len(config.goal_tasks), latent_dim))
         if config.training_stage == "planner":
-            self.world_model.requires_grad_(False)
+            self._freeze_world_model()
         self._latent_data: LatentDataset | None = None
         self._warned_untrained = False
         self._world_model_terms_logged = False  # this process has logged stage-1 terms (see _enter_planner_stage)
@@ -360,7 +360,7 @@ class HDFlowPolicy(PreTrainedPolicy):
                 "Stage 2 builds its static latent dataset from the training dataset, but this policy was "
                 "constructed without `dataset_meta` (lerobot-train passes it through make_policy)."
             )
-        self.world_model.requires_grad_(False)
+        self._freeze_world_model()
         device = self.training_step.device
         logger.info("HDFlow stage 2: world model frozen; building the static latent dataset.")
         if self._world_model_terms_logged:
@@ -383,6 +383,12 @@ class HDFlowPolicy(PreTrainedPolicy):
         if self.projector is not None:
             self.projector.set_bank(self.planner_latents(data.manifold_bank(self.config.manifold_bank_size)))
         self._latent_data = data
+
+    def _freeze_world_model(self) -> None:
+        """Stage 2 trains on frozen latents; the IDM head alone keeps training when it is refit (idm_lookahead > 1)."""
+        self.world_model.requires_grad_(False)
+        if self.config.idm_lookahead > 1:
+            self.world_model.inverse_dynamics.requires_grad_(True)
 
     def _planner_loss(self, batch_size: int) -> tuple[Tensor, dict]:
         """L_planner and its terms. Only the terms of components this variant has are logged (fd: no hl_loss, no
@@ -414,6 +420,11 @@ class HDFlowPolicy(PreTrainedPolicy):
             e_neg = self.energy_model(failed["plan"], None, failed["z_start"], failed["energy_goal"])
             weighted["ebm_loss"] = (cfg.lambda_ebm, energy_contrastive_loss(e_pos, e_neg))
             diagnostics.update(energy_success=e_pos.mean(), energy_failure=e_neg.mean())
+        if cfg.idm_lookahead > 1:
+            # Raw latents, as the IDM reads them at inference; no other network sees this term, so it needs no weight.
+            pairs = data.sample_lookahead_pairs(batch_size, cfg.idm_lookahead, cfg.idm_episodes == "successful")
+            error = self.world_model.inverse_dynamics.squared_error(pairs["z_t"], pairs["z_target"], pairs["action"])
+            weighted["idm_lookahead_loss"] = (1.0, error.mean())
         loss = sum(weight * value for weight, value in weighted.values())
         logged = {"loss": loss, **{k: v for k, (_, v) in weighted.items()}, **diagnostics}
         values = torch.stack([v.detach().float() for v in logged.values()]).tolist()  # one host sync
@@ -622,6 +633,9 @@ class HDFlowPolicy(PreTrainedPolicy):
             "diffusion_steps": f"{c.num_train_timesteps} / {c.num_inference_steps}",
             "ode": f"{c.ode_solver}, {c.ode_steps} steps", "goal_tasks": c.goal_tasks, "success_key": c.success_key,
             "planner_weights": self._planner_weights_description(),
+            "idm_targets": ("recorded consecutive latents (stage 1)" if c.idm_lookahead == 1 else
+                            f"recorded consecutive latents (stage 1), refit in stage 2 on targets towards the latent "
+                            f"up to {c.idm_lookahead} steps ahead"),
         }
         template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
         # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub

@@ -111,6 +111,8 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"sequence_length": 1}, "sequence_length"),
         ({"prediction_type": "v_prediction"}, "prediction_type"),
         ({"planner_ema_decay": 1.0}, "planner_ema_decay"),
+        ({"idm_lookahead": 0}, "idm_lookahead"),
+        ({"idm_lookahead": 36}, "idm_lookahead.*subgoal_interval"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -184,6 +186,29 @@ def test_world_model_is_frozen_in_stage_two(trained):
     policy = trained[0]
     assert not any(p.requires_grad for p in policy.world_model.parameters())
     assert all(p.requires_grad for p in policy.low_level.parameters())
+
+
+def test_inverse_dynamics_is_left_alone_in_stage_two_by_default(trained):
+    """idm_lookahead=1 (the paper): stage 2 has no IDM term (and the IDM is frozen with the world model, above)."""
+    _, _, _, logs = trained
+    assert all("idm_lookahead_loss" not in terms for terms in logs)
+
+
+def test_stage_two_refits_the_inverse_dynamics_alone_on_lookahead_targets(point_dataset):
+    """idm_lookahead > 1: the IDM head trains in stage 2 (its term logged), the rest of the world model stays frozen."""
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(point_dataset, idm_lookahead=3)
+    batches = training_batches(point_dataset, policy.config)
+    train_steps(policy, pre, batches, 3)  # stage 1
+    before = {k: v.clone() for k, v in policy.world_model.state_dict().items()}
+    logs = train_steps(policy, pre, batches, 3)
+    assert all(math.isfinite(terms["idm_lookahead_loss"]) and terms["idm_lookahead_loss"] > 0 for terms in logs)
+    after = policy.world_model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("inverse_dynamics.") for k in changed), changed
+    assert all(p.requires_grad for p in policy.world_model.inverse_dynamics.parameters())
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "refit in stage 2 on targets towards the latent up to 3 steps ahead" in card
 
 
 def test_forward_leaves_the_batch_unchanged(point_dataset, trained):

@@ -1,12 +1,20 @@
-"""The static latent dataset of stage 2: episode reading, plan / segment indexing, goals."""
+"""The static latent dataset of stage 2: episode reading, plan / segment / lookahead-pair indexing, goals."""
 
+import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from conftest import ACTION_DIM, TINY_POLICY_KWARGS
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
-from lerobot_hdflow.latent_dataset import READ_WINDOW, _read_episode, build_latent_dataset, medoid
+from lerobot_hdflow.latent_dataset import (
+    READ_WINDOW,
+    LatentDataset,
+    _read_episode,
+    build_latent_dataset,
+    make_observation_normalizer,
+    medoid,
+)
 
 
 def test_windowed_video_reads_match_frame_by_frame_reads(dataset_factory):
@@ -54,6 +62,48 @@ def test_plans_segments_and_goals_index_the_filtered_episodes(point_dataset):
     assert torch.equal(data.task_goals[0], medoid(successful_goals))
     assert torch.equal(data.goals[~data.success], data.task_goals[0].expand(4, -1))
     assert data.manifold_bank(1000).shape == (6 * (length - h), k, data.latents.shape[1])
+
+
+def test_latent_dataset_holds_the_normalised_recorded_actions(point_dataset):
+    meta = LeRobotDatasetMetadata(point_dataset.repo_id, root=point_dataset.root)
+    config = HDFlowConfig(**TINY_POLICY_KWARGS)
+    policy = make_policy(config, ds_meta=meta).eval()
+    data = build_latent_dataset(policy.world_model, config, meta, meta.stats, "cpu")
+    recorded = torch.stack(list(LeRobotDataset(point_dataset.repo_id, root=point_dataset.root).hf_dataset
+                                .with_format("torch")["action"]))
+    normalizer = make_observation_normalizer(config, meta.stats)
+    assert data.actions.shape == (data.latents.shape[0], ACTION_DIM)
+    torch.testing.assert_close(data.actions, normalizer({"action": recorded})["action"])
+
+
+def test_lookahead_pairs_lie_on_the_line_to_a_later_latent_and_carry_the_recorded_action():
+    # Frame i has latent (i, i^2) and action i: a pair tells its frame t, and its target the k it used.
+    lengths = torch.tensor([12, 9, 15])
+    n = int(lengths.sum())
+    frame = torch.arange(n, dtype=torch.float32)
+    data = LatentDataset(
+        latents=torch.stack([frame, frame**2], dim=1), actions=frame[:, None], starts=torch.tensor([0, 12, 21]),
+        lengths=lengths, success=torch.tensor([True, False, True]), task_index=torch.zeros(3, dtype=torch.long),
+        goals=torch.zeros(3, 2), energy_goals=torch.zeros(3, 2), task_goals=torch.zeros(1, 2),
+        task_has_goal=torch.ones(1, dtype=torch.bool), plan_length=2, plan_stride=4, segment_length=4,
+    )
+    pairs = data.sample_lookahead_pairs(400, 3, successful_only=True, generator=torch.Generator().manual_seed(0))
+    t = pairs["z_t"][:, 0].long()
+    episode = torch.searchsorted(data.starts, t, right=True) - 1
+    assert data.success[episode].all()
+    assert (t - data.starts[episode] <= lengths[episode] - 1 - data.segment_length).all()  # a segment after t
+    assert torch.equal(pairs["action"][:, 0], t.float())
+    # On the line z_t + (z_{t+k} - z_t) / k: the first coordinate is t + 1 whatever k, the second t^2 + 2 t + k.
+    torch.testing.assert_close(pairs["z_target"][:, 0], t + 1.0)
+    k = pairs["z_target"][:, 1] - t**2 - 2 * t
+    torch.testing.assert_close(k, k.round())
+    assert set(k.round().long().tolist()) == {1, 2, 3}
+    everywhere = data.sample_lookahead_pairs(400, 1, successful_only=False, generator=torch.Generator().manual_seed(1))
+    from_failed = ~data.success[torch.searchsorted(data.starts, everywhere["z_t"][:, 0].long(), right=True) - 1]
+    assert from_failed.any() and not from_failed.all()
+    torch.testing.assert_close(everywhere["z_target"], data.latents[everywhere["z_t"][:, 0].long() + 1])
+    with pytest.raises(ValueError, match="max_lookahead"):
+        data.sample_lookahead_pairs(4, data.segment_length + 1, successful_only=True)
 
 
 def test_medoid_is_the_most_central_point():
