@@ -149,6 +149,9 @@ class HDFlowConfig(PreTrainedConfig):
     # fit on recorded pairs alone reads such targets badly (benchmarks/results/closed_loop_probe.md). 1: no refit,
     # the paper's L_IDM in stage 1 only. At most subgoal_interval (each training start has that many steps after it).
     idm_lookahead: int = 1
+    # Pairs per stage-2 step for that refit: the IDM is a small MLP, so a batch many times the planners' costs little,
+    # and at the planners' 32 it stays under-fit in a CPU budget of a few thousand steps (closed_loop_probe.md).
+    idm_lookahead_batch_size: int = 1024
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -255,6 +258,7 @@ class HDFlowConfig(PreTrainedConfig):
         positive_ints = (
             "stoch_num_vars", "stoch_num_classes", "deter_dim", "wm_hidden_dim", "embed_dim", "cnn_channels",
             "dinov2_image_size", "cnn_image_size", "decoder_image_size", "goal_warmup_steps", "sequence_length", "goal_offset", "contrastive_projection_dim", "idm_hidden_dim", "idm_num_layers", "idm_lookahead",
+            "idm_lookahead_batch_size",
             "num_subgoals", "subgoal_interval", "planner_num_layers", "planner_num_heads", "planner_hidden_dim",
             "num_train_timesteps", "num_inference_steps", "ebm_num_layers", "ebm_num_heads", "ebm_hidden_dim",
             "manifold_k", "manifold_bank_size", "ode_steps", "ode_max_evals",

@@ -422,7 +422,8 @@ class HDFlowPolicy(PreTrainedPolicy):
             diagnostics.update(energy_success=e_pos.mean(), energy_failure=e_neg.mean())
         if cfg.idm_lookahead > 1:
             # Raw latents, as the IDM reads them at inference; no other network sees this term, so it needs no weight.
-            pairs = data.sample_lookahead_pairs(batch_size, cfg.idm_lookahead, cfg.idm_episodes == "successful")
+            pairs = data.sample_lookahead_pairs(cfg.idm_lookahead_batch_size, cfg.idm_lookahead,
+                                                cfg.idm_episodes == "successful")
             error = self.world_model.inverse_dynamics.squared_error(pairs["z_t"], pairs["z_target"], pairs["action"])
             weighted["idm_lookahead_loss"] = (1.0, error.mean())
         loss = sum(weight * value for weight, value in weighted.values())

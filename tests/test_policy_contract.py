@@ -13,6 +13,7 @@ from lerobot.policies.factory import get_policy_class, make_policy, make_pre_pos
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
+from lerobot_hdflow.latent_dataset import LatentDataset
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 
 
@@ -194,14 +195,24 @@ def test_inverse_dynamics_is_left_alone_in_stage_two_by_default(trained):
     assert all("idm_lookahead_loss" not in terms for terms in logs)
 
 
-def test_stage_two_refits_the_inverse_dynamics_alone_on_lookahead_targets(point_dataset):
-    """idm_lookahead > 1: the IDM head trains in stage 2 (its term logged), the rest of the world model stays frozen."""
+def test_stage_two_refits_the_inverse_dynamics_alone_on_lookahead_targets(point_dataset, monkeypatch):
+    """idm_lookahead > 1: the IDM head trains in stage 2 (its term logged) on idm_lookahead_batch_size pairs per
+    step, the rest of the world model stays frozen."""
     torch.manual_seed(0)
-    policy, pre, _, _ = make_tiny(point_dataset, idm_lookahead=3)
+    policy, pre, _, _ = make_tiny(point_dataset, idm_lookahead=3, idm_lookahead_batch_size=40)
     batches = training_batches(point_dataset, policy.config)
     train_steps(policy, pre, batches, 3)  # stage 1
     before = {k: v.clone() for k, v in policy.world_model.state_dict().items()}
+    sampled = []
+    original = LatentDataset.sample_lookahead_pairs
+
+    def spy(self, batch_size, max_lookahead, successful_only, generator=None):
+        sampled.append((batch_size, max_lookahead))
+        return original(self, batch_size, max_lookahead, successful_only, generator)
+
+    monkeypatch.setattr(LatentDataset, "sample_lookahead_pairs", spy)
     logs = train_steps(policy, pre, batches, 3)
+    assert sampled == [(40, 3)] * 3
     assert all(math.isfinite(terms["idm_lookahead_loss"]) and terms["idm_lookahead_loss"] > 0 for terms in logs)
     after = policy.world_model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
