@@ -9,14 +9,18 @@ Two measures on a checkpoint (stage 1 is enough):
    "expert": the scripted expert is run once on the seed and its filtered latents z*_t are kept, then the
    seed is replayed following them in time; "nearest": at every step z*_{t+1} is the next latent of the
    demonstration frame (successful episodes of the dataset) nearest to z_t, a perfect planner re-planned
-   at every step from wherever the robot is. Reported: phases completed, and (expert oracle) how far the
-   end effector and the first part are from the expert's at a few times.
+   at every step from wherever the robot is. A third, "expert-subgoals" (needs trained planners), keeps
+   the checkpoint's low level: the subgoal is the expert's latent at the next multiple of H (as the MPC
+   loop re-chooses it every H steps), the segment is re-planned from z_t at every step and the IDM reads
+   its first latent: a perfect high level, to separate the low level + IDM from the high level.
+   Reported: phases completed, and (expert oracles) how far the end effector and the first part are from
+   the expert's at a few times.
 
 A policy cannot execute better than its IDM tracks a perfect plan, so this separates world-model/IDM
 problems from planner problems. Results go to benchmarks/results/idm_tracking.md (appended per run).
 
 Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
-           --dataset-root <dataset> [--plan expert|nearest] [--seeds 3] [--max-steps 400] [--label text]
+           --dataset-root <dataset> [--plan expert|nearest|expert-subgoals] [--seeds 3] [--max-steps 400] [--label text]
 """
 
 import argparse
@@ -109,15 +113,23 @@ def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest:
     return {"seed": seed, "phases": int(info["phases_completed"]), "success": bool(info["is_success"])}
 
 
-def track(policy, pre, post, task, randomness, seed, max_steps) -> dict:
+def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "expert") -> dict:
     env = FrankaAssemblyEnv(task=task, randomness=randomness, obs_type="state")
     expert = make_expert(env, seed=seed)
     expert_latents, expert_info, expert_trace = rollout(env, seed, policy, pre, lambda obs, z, t: expert.act(obs),
                                                         max_steps, on_reset=expert.reset)
+    last = len(expert_latents) - 1
+    low_level, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
+    h, generator = policy.config.subgoal_interval, torch.Generator().manual_seed(seed)
+
+    def next_latent(z, t):
+        if plan == "expert":
+            return expert_latents[min(t + 1, last)]
+        subgoal = expert_latents[min((t // h + 1) * h, last)]
+        return to_planner.inverse(low_level.sample(to_planner(z), to_planner(subgoal), generator=generator))[:, 0]
 
     def idm_towards_expert(obs, z, t):
-        target = expert_latents[min(t + 1, len(expert_latents) - 1)]
-        return post(policy.world_model.inverse_dynamics(z, target)).numpy()[0]
+        return post(policy.world_model.inverse_dynamics(z, next_latent(z, t))).numpy()[0]
 
     _, info, trace = rollout(env, seed, policy, pre, idm_towards_expert, max_steps)
     deviation = {}
@@ -141,6 +153,9 @@ def markdown(result: dict, info: dict) -> str:
                      f"(episodes of up to {result['max_steps']} steps).\n\n| seed | phases | success |\n| --- | --- | --- |\n")
         lines += [f"| {row['seed']} | {row['phases']} | {row['success']} |\n" for row in result["tracking"]]
         return "".join(lines) + "\n"
+    if result["plan"] == "expert-subgoals":
+        lines.append(f"Oracle: the expert's latent every H = {result['subgoal_interval']} steps as the subgoal, the "
+                     "checkpoint's low level re-planned at every step, the IDM on its first latent.\n\n")
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
                  "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
     for row in result["tracking"]:
@@ -157,17 +172,21 @@ def main() -> None:
     p.add_argument("--randomness", default="low")
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=400)
-    p.add_argument("--plan", choices=("expert", "nearest"), default="expert",
-                   help="the oracle plan: the expert's latents in time, or the nearest demonstration frame's next latent")
+    p.add_argument("--plan", choices=("expert", "nearest", "expert-subgoals"), default="expert",
+                   help="the oracle plan: the expert's latents in time, the nearest demonstration frame's next latent, "
+                        "or the checkpoint's low level towards the expert's latents every H steps")
     p.add_argument("--label", default="")
     args = p.parse_args()
     torch.manual_seed(0)
     policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
+    if args.plan == "expert-subgoals" and not policy.planners_trained:
+        raise SystemExit("--plan expert-subgoals runs the checkpoint's low level: give a checkpoint after stage 2.")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
     info = machine_info()
     result = {"label": args.label or args.checkpoint, "command": command_line(), "date": now(),
               "checkpoint": args.checkpoint, "dataset": args.dataset_root, "task": args.task,
-              "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps}
+              "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps,
+              "subgoal_interval": policy.config.subgoal_interval}
     result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
     nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
     print("fit:", json.dumps(result["fit"]), flush=True)
@@ -176,7 +195,7 @@ def main() -> None:
         if args.plan == "nearest":
             row = track_nearest(policy, pre, post, args.task, args.randomness, seed, args.max_steps, nearest)
         else:
-            row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps)
+            row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps, args.plan)
         print(json.dumps(row), flush=True)
         result["tracking"].append(row)
     append_result(MD_PATH, markdown(result, info))
