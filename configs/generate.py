@@ -1,7 +1,8 @@
 """Writes the ``lerobot-train --config_path=configs/<name>.json`` files of this folder.
 
 One config per task of the suite and observation type (``state``, ``pixels_state``) at the paper's sizes,
-plus ``one_leg_state_cpu.json`` with the small networks of the CPU demo. The JSON files are committed;
+plus ``one_leg_state_cpu.json`` with the CPU demo's settings (``lerobot_hdflow.demo.CPU_POLICY_FLAGS``: small
+networks, no RSSM, H = 20, the IDM's lookahead refit) and budget (3000 + 2000 steps). The JSON files are committed;
 edit this script and re-run it (``python configs/generate.py``) rather than editing them by hand, so
 they stay consistent (tests/test_e2e_configs.py checks that they match).
 
@@ -71,15 +72,15 @@ def paper_config(task: str, obs_type: str) -> dict:
 
 def cpu_config() -> dict:
     config = paper_config("one_leg", "state")
-    config["policy"].update(CPU_POLICY, device="cpu", vision_backbone="cnn", world_model_steps=1_500)
+    config["policy"].update(CPU_POLICY, device="cpu", vision_backbone="cnn", world_model_steps=3_000)
     config.update(
         job_name="hdflow_one_leg_low_state_cpu",
-        steps=3_000,
+        steps=5_000,
         batch_size=32,
         log_freq=100,
-        save_freq=1_500,
+        save_freq=2_500,
         # One evaluation, at the end: a 700-step episode takes tens of seconds on a CPU.
-        env_eval_freq=3_000,
+        env_eval_freq=5_000,
         eval={"n_episodes": 4, "batch_size": 2, "use_async_envs": True},
     )
     return config

@@ -22,25 +22,30 @@ from pathlib import Path
 
 from sim_envs.record import RECORDING_INFO, observation_version_mismatch
 
-# Small networks for a CPU run, and what a budget of about a thousand steps per stage needs: a larger
-# step size than the paper's 1e-4 (tuned for 50k+ steps), and an inverse dynamics model that shapes the
-# latents (lambda_idm 1.0) and learns from successful episodes only (the noise bursts of failed ones
-# make it command small random roll/pitch rotations, which the orientation target integrates into a
-# tilted gripper). Measured in benchmarks/results/idm_tracking.md. kl_free_nats 5 (DreamerV3's 1 nat
-# squeezes the per-step information the posterior keeps): the TCP position decoded from the latent is
-# 0.77 cm off instead of 1.00 cm after 1000 steps (benchmarks/results/latent_precision.md). Everything else (step
-# counts of the samplers, guidance, projection, subgoal interval) stays at the paper's values.
+# Small networks for a CPU run, and what a budget of a few thousand steps needs (each measured in benchmarks/results/):
+# - a larger step size than the paper's 1e-4 (tuned for 50k+ steps);
+# - no RSSM (the paper's "w/o RSSM" ablation: the latent embeds the current state observation): at this budget the
+#   RSSM's filtered belief drifts centimetres off (closed_loop_probe.md), the encoder's latent does not;
+# - an inverse dynamics model that shapes the latents (lambda_idm 1.0) and learns from successful episodes only (the
+#   noise bursts of failed ones make it command small random rotations that tilt the gripper; idm_tracking.md), refit
+#   in stage 2 on targets towards latents up to 20 steps ahead (idm_lookahead; the planned next latent is never
+#   exactly a recorded one, closed_loop_probe.md);
+# - subgoals 20 steps apart (the paper's 35 x 20 subgoals outlast these 290-450-step demonstrations, planner_fit.md)
+#   and the low level re-planned from the current latent at every step with 4 Euler steps (the hand stays upright).
+# Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
-    "stoch_num_vars": 16,
-    "stoch_num_classes": 16,
-    "deter_dim": 128,
-    "wm_hidden_dim": 128,
+    "use_rssm": False,
     "embed_dim": 64,
-    "kl_free_nats": 5.0,
+    "wm_hidden_dim": 128,
     "lambda_idm": 1.0,
     "idm_episodes": "successful",
     "idm_hidden_dim": 256,
+    "idm_lookahead": 20,
+    "subgoal_interval": 20,
+    "segment_replan_interval": 1,
+    "ode_solver": "euler",
+    "ode_steps": 4,
     "planner_num_layers": 2,
     "planner_num_heads": 4,
     "planner_hidden_dim": 128,
@@ -84,13 +89,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="one_leg")
     p.add_argument("--randomness", default="low", choices=("low", "med", "high"))
-    p.add_argument("--successes", type=int, default=40, help="successful demonstrations to record")
-    p.add_argument("--failures", type=int, default=20, help="failed demonstrations to record")
+    p.add_argument("--successes", type=int, default=200, help="successful demonstrations to record")
+    p.add_argument("--failures", type=int, default=50, help="failed demonstrations to record")
     p.add_argument("--perturbation", type=float, default=0.3,
                    help="chance per step of a coarse motion that the recorded demonstrator's hand is pushed off its "
                         "path and corrects itself (sim_envs.record --perturbation-probability; 0: the plain script)")
-    p.add_argument("--steps", type=int, default=2000, help="lerobot-train steps (both stages)")
-    p.add_argument("--world-model-fraction", type=float, default=0.5, help="share of --steps for stage 1")
+    p.add_argument("--steps", type=int, default=5000, help="lerobot-train steps (both stages)")
+    p.add_argument("--world-model-fraction", type=float, default=0.6, help="share of --steps for stage 1")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="processes for recording and evaluation")

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 import lerobot_policy_hdflow  # noqa: F401  (registers the hdflow policy and the franka_assembly env)
+from lerobot_hdflow.demo import CPU_POLICY_FLAGS
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 sys.path.insert(0, str(CONFIG_DIR))
@@ -68,14 +69,17 @@ def test_config_parses_with_lerobot_train(name, tmp_path):
         else:
             assert not cameras
     assert isinstance(cfg.policy, HDFlowConfig)
-    assert cfg.policy.subgoal_interval == PAPER_INTERVALS[task] and cfg.policy.num_subgoals == 20
+    assert cfg.policy.num_subgoals == 20
     assert cfg.policy.push_to_hub is False
     assert cfg.dataset.repo_id == f"local/{task}_low_{obs_type}"
     assert 0 < cfg.policy.world_model_steps < cfg.steps
-    if name.endswith("_cpu"):
-        assert cfg.policy.device == "cpu" and cfg.policy.vision_backbone == "cnn" and cfg.policy.deter_dim == 128
+    if name.endswith("_cpu"):  # the demo's settings
+        assert cfg.policy.device == "cpu" and cfg.policy.vision_backbone == "cnn"
+        for flag, value in CPU_POLICY_FLAGS.items():
+            assert getattr(cfg.policy, flag) == value, flag
     else:  # the paper's sizes (Appendix "Implementation Details")
         p = cfg.policy
+        assert p.subgoal_interval == PAPER_INTERVALS[task] and p.use_rssm
         assert (p.stoch_num_vars, p.stoch_num_classes, p.deter_dim) == (32, 32, 1024)
         assert (p.planner_num_layers, p.planner_num_heads, p.planner_hidden_dim) == (4, 8, 512)
         assert (p.num_train_timesteps, p.num_inference_steps, p.ode_solver, p.ode_steps) == (1000, 100, "dopri5", 20)
