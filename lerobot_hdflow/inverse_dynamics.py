@@ -34,7 +34,7 @@ class InverseDynamics(nn.Module):
         return self.net(torch.cat([z_t, z_next], dim=-1))
 
     def squared_error(self, z_t: Tensor, z_next: Tensor, actions: Tensor) -> Tensor:
-        """Per-pair squared error of the predicted action, averaged over action dimensions (...)."""
+        """Squared error of the predicted action averaged over its dimensions: (..., D) pairs -> (...)."""
         return (self(z_t, z_next) - actions).pow(2).mean(dim=-1)
 
     def loss(self, latents: Tensor, actions: Tensor, valid: Tensor | None = None) -> Tensor:
