@@ -75,7 +75,9 @@ class HDFlowConfig(PreTrainedConfig):
     towards the same first subgoal (no high-level call), so the latents the IDM tracks start from where the
     robot really is. ``idm_current_latent`` says which latent is z_t in
     a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent, z_{t+1} the planned
-    next latent) or "planned" (open loop along the planned segment).
+    next latent) or "planned" (open loop along the planned segment). ``idm_target_offset`` k > 1 (off by
+    default) makes z_{t+1} the planned latent k steps ahead brought back to one step, z_t + (z_{t+k} - z_t) / k
+    (the targets an IDM refit with ``idm_lookahead`` >= k was trained on).
     """
 
     # ----- Inputs / outputs -----
@@ -223,6 +225,7 @@ class HDFlowConfig(PreTrainedConfig):
     plan_drift_distance: float | None = None
     segment_replan_interval: int | None = None  # None: follow each segment until the next high-level replan
     idm_current_latent: str = "filtered"
+    idm_target_offset: int = 1  # 1: the paper's planned next latent; k: one step towards the latent k steps ahead
 
     # ----- Optimiser (paper: AdamW-style, lr 1e-4, batch 64 via --batch_size=64) -----
     optimizer_lr: float = 1e-4
@@ -258,7 +261,7 @@ class HDFlowConfig(PreTrainedConfig):
         positive_ints = (
             "stoch_num_vars", "stoch_num_classes", "deter_dim", "wm_hidden_dim", "embed_dim", "cnn_channels",
             "dinov2_image_size", "cnn_image_size", "decoder_image_size", "goal_warmup_steps", "sequence_length", "goal_offset", "contrastive_projection_dim", "idm_hidden_dim", "idm_num_layers", "idm_lookahead",
-            "idm_lookahead_batch_size",
+            "idm_lookahead_batch_size", "idm_target_offset",
             "num_subgoals", "subgoal_interval", "planner_num_layers", "planner_num_heads", "planner_hidden_dim",
             "num_train_timesteps", "num_inference_steps", "ebm_num_layers", "ebm_num_heads", "ebm_hidden_dim",
             "manifold_k", "manifold_bank_size", "ode_steps", "ode_max_evals",
@@ -290,6 +293,11 @@ class HDFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"`idm_lookahead` ({self.idm_lookahead}) cannot exceed `subgoal_interval` ({self.subgoal_interval}): "
                 "stage 2 draws its IDM targets at most one segment ahead."
+            )
+        if self.idm_target_offset > self.subgoal_interval:
+            raise ValueError(
+                f"`idm_target_offset` ({self.idm_target_offset}) cannot exceed `subgoal_interval` "
+                f"({self.subgoal_interval}): the IDM reads its target from the current segment."
             )
         if not 0 <= self.cfg_dropout < 1:
             raise ValueError(f"`cfg_dropout` must be in [0, 1), got {self.cfg_dropout}.")

@@ -546,13 +546,18 @@ class HDFlowPolicy(PreTrainedPolicy):
         return replan
 
     def _idm_inputs(self, steps: Tensor) -> tuple[Tensor, Tensor]:
-        """(z_t, z_{t+1}) for the next action of each row, `steps` actions into its segment."""
+        """(z_t, z_{t+1}) for the next action of each row, `steps` actions into its segment; with
+        idm_target_offset k, z_{t+1} = z_t + (z_{t+k} - z_t) / k, k shortened where the segment ends sooner."""
         rows = torch.arange(self._segment.shape[0], device=self._segment.device)
-        z_next = self._segment[rows, steps]
         if self.config.idm_current_latent == "filtered":
-            return self._latent, z_next
-        z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
-        return z_now, z_next
+            z_now = self._latent
+        else:
+            z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
+        if self.config.idm_target_offset == 1:
+            return z_now, self._segment[rows, steps]
+        ahead = (steps + self.config.idm_target_offset - 1).clamp(max=self._segment.shape[1] - 1)
+        offset = (ahead - steps + 1).to(z_now.dtype)[:, None]
+        return z_now, z_now + (self._segment[rows, ahead] - z_now) / offset
 
     def _start_step(self, batch: Mapping[str, Tensor]) -> None:
         latent = self._observe(batch)

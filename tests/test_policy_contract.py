@@ -114,6 +114,8 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"planner_ema_decay": 1.0}, "planner_ema_decay"),
         ({"idm_lookahead": 0}, "idm_lookahead"),
         ({"idm_lookahead": 36}, "idm_lookahead.*subgoal_interval"),
+        ({"idm_target_offset": 0}, "idm_target_offset"),
+        ({"idm_target_offset": 36}, "idm_target_offset.*subgoal_interval"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -433,6 +435,25 @@ def test_open_loop_idm_uses_the_planned_latents(point_dataset, trained, monkeypa
     torch.testing.assert_close(first, policy.world_model.inverse_dynamics(policy._plan_start, policy._segment[:, 0]))
     second = policy.select_action(obs)
     torch.testing.assert_close(second, policy.world_model.inverse_dynamics(policy._segment[:, 0], policy._segment[:, 1]))
+
+
+def test_idm_target_offset_reads_one_step_towards_the_latent_k_ahead(point_dataset, trained, monkeypatch):
+    """idm_target_offset=k: a_t = IDM(z_t, z_t + (planned z_{t+k} - z_t) / k), k shortened at the segment's end."""
+    policy, pre, _, _ = trained
+    h, k = policy.config.subgoal_interval, 3
+    monkeypatch.setattr(policy.config, "idm_target_offset", k)
+    policy.reset()
+    obs = pre(observation(point_dataset, batch_size=2))
+    idm = policy.world_model.inverse_dynamics
+    for step in range(h):
+        action = policy.select_action(obs)
+        z, ahead = policy._latent, min(step + k - 1, h - 1)
+        offset = ahead - step + 1
+        expected = idm(z, z + (policy._segment[:, ahead] - z) / offset)
+        torch.testing.assert_close(action, expected)
+        if offset > 1:  # the target is not the plain next latent (which offset 1, the default, reads)
+            assert not torch.allclose(action, idm(z, policy._segment[:, step]))
+    assert offset == 1  # the last step of a segment has only its end left to read
 
 
 @pytest.mark.parametrize("variant", ["hd", "hf", "fd"])
