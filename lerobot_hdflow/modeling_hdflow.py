@@ -553,11 +553,16 @@ class HDFlowPolicy(PreTrainedPolicy):
             z_now = self._latent
         else:
             z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
+        return z_now, self._idm_target(z_now, steps)
+
+    def _idm_target(self, z_now: Tensor, steps: Tensor) -> Tensor:
+        """The latent the IDM reads as z_{t+1} for rows `steps` actions into their segment (see _idm_inputs)."""
+        rows = torch.arange(self._segment.shape[0], device=self._segment.device)
         if self.config.idm_target_offset == 1:
-            return z_now, self._segment[rows, steps]
+            return self._segment[rows, steps]
         ahead = (steps + self.config.idm_target_offset - 1).clamp(max=self._segment.shape[1] - 1)
         offset = (ahead - steps + 1).to(z_now.dtype)[:, None]
-        return z_now, z_now + (self._segment[rows, ahead] - z_now) / offset
+        return z_now + (self._segment[rows, ahead] - z_now) / offset
 
     def _start_step(self, batch: Mapping[str, Tensor]) -> None:
         latent = self._observe(batch)
@@ -591,14 +596,17 @@ class HDFlowPolicy(PreTrainedPolicy):
         """Filter the observation, plan from it and return the whole segment's actions (B, H, action_dim).
 
         The chunk is open loop after its first action (future filtered latents are unknown): action i
-        maps planned latent i-1 (the current latent for i = 0) to planned latent i. The policy assumes the
+        maps planned latent i-1 (the current latent for i = 0) to planned latent i (or one step towards
+        latent i + k - 1 with idm_target_offset k). The policy assumes the
         whole chunk is executed before the next call.
         """
         with torch.inference_mode(False), torch.no_grad():
             self._start_step(self._outside_inference_mode(batch))
             self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
             previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
-            actions = self.world_model.inverse_dynamics(previous, self._segment)
+            steps = [torch.full_like(self._steps_done, i) for i in range(self._segment.shape[1])]
+            targets = torch.stack([self._idm_target(previous[:, i], step) for i, step in enumerate(steps)], dim=1)
+            actions = self.world_model.inverse_dynamics(previous, targets)
             self._steps_done[:] = self._segment.shape[1]
             self._segment_step[:] = self._segment.shape[1]
             self._prev_action = actions[:, -1]

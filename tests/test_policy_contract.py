@@ -454,6 +454,12 @@ def test_idm_target_offset_reads_one_step_towards_the_latent_k_ahead(point_datas
         if offset > 1:  # the target is not the plain next latent (which offset 1, the default, reads)
             assert not torch.allclose(action, idm(z, policy._segment[:, step]))
     assert offset == 1  # the last step of a segment has only its end left to read
+    chunk = policy.predict_action_chunk(obs)  # open loop: action i starts from planned latent i - 1
+    previous = torch.cat([policy._latent[:, None], policy._segment[:, :-1]], dim=1)
+    for i in range(h):
+        ahead = min(i + k - 1, h - 1)
+        z = previous[:, i]
+        torch.testing.assert_close(chunk[:, i], idm(z, z + (policy._segment[:, ahead] - z) / (ahead - i + 1)))
 
 
 @pytest.mark.parametrize("variant", ["hd", "hf", "fd"])
