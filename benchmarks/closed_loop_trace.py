@@ -47,7 +47,7 @@ def trace(policy, pre, post, env, seed: int, steps: int, every: int) -> list[dic
     for step in range(1, steps + 1):
         action = post(policy.select_action(observation_batch(pre, obs, env.task_description)))[0].numpy()
         if step % every == 0 or step == 1:
-            aimed = policy._segment[0, policy._segment_step[0] - 1][None]  # the z_{t+1} the IDM just read
+            aimed = policy._idm_inputs(policy._segment_step - 1)[1]  # the z_{t+1} the IDM just read
             row = {"step": step, "hand": obs["agent_pos"][TCP].copy(), "part": obs["environment_state"][PART].copy(),
                    "believed": decode(policy._latent), "aimed": decode(aimed),
                    "segment_end": decode(policy._segment[:, -1]), "action": action[TCP].copy()}

@@ -32,7 +32,10 @@ from sim_envs.record import RECORDING_INFO, observation_version_mismatch
 #   in stage 2 on targets towards latents up to 20 steps ahead (idm_lookahead; the planned next latent is never
 #   exactly a recorded one, closed_loop_probe.md);
 # - subgoals 20 steps apart (the paper's 35 x 20 subgoals outlast these 290-450-step demonstrations, planner_fit.md)
-#   and the low level re-planned from the current latent at every step with 4 Euler steps (the hand stays upright).
+#   and the low level re-planned from the current latent at every step with 4 Euler steps (the hand stays upright);
+# - the IDM reading one step towards the planned latent 10 steps ahead (idm_target_offset; the first planned latent
+#   alone is mostly sampling noise next to one step's motion: with it the demo's checkpoint solved no episode,
+#   with the read-ahead the first ones, inference_sweep.md).
 # Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
@@ -43,6 +46,7 @@ CPU_POLICY_FLAGS = {
     "idm_episodes": "successful",
     "idm_hidden_dim": 256,
     "idm_lookahead": 20,
+    "idm_target_offset": 10,
     "subgoal_interval": 20,
     "segment_replan_interval": 1,
     "ode_solver": "euler",
