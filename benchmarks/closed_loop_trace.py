@@ -4,7 +4,7 @@ Runs the policy's own MPC loop (`select_action`) on one env seed and, every few 
 world model's decoder) the latents the loop works with: the filtered belief of the current observation, the planned
 latent the inverse dynamics model just aimed at, the end of the current segment and the first subgoal (which the
 segment is conditioned to end at). Next to them the observed hand (TCP) and first-part positions and the commanded
-position step. Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too
+position step, and the hand's yaw and gripper width, observed and aimed (what screwing turns and regrasps with). Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too
 slowly, a belief that decodes to a demonstration-like state the robot is not in, a segment that does not end at its
 subgoal. Appends one section to benchmarks/results/closed_loop_trace.md.
 
@@ -17,13 +17,14 @@ import argparse
 
 import numpy as np
 import torch
-from closed_loop_probe import add_inference_overrides, load_policy, observation_batch, state_statistics
+from closed_loop_probe import add_inference_overrides, load_policy, observation_batch, state_statistics, tilt_and_yaw_deg
 from sim_bench_utils import RESULTS_DIR, TCP, append_result, command_line, header, machine_info, now
 
 from sim_envs.env import FrankaAssemblyEnv
 
 MD_PATH = RESULTS_DIR / "closed_loop_trace.md"
 PART = slice(0, 3)  # observation.environment_state[:3]: the first part's position
+ORIENTATION, GRIPPER = slice(3, 7), 13  # observation.state: the TCP's quaternion and the gripper width
 
 
 def cm(v: np.ndarray, axes: tuple[int, ...]) -> str:
@@ -34,11 +35,12 @@ def cm(v: np.ndarray, axes: tuple[int, ...]) -> str:
 def trace(policy, pre, post, env, seed: int, steps: int, every: int) -> list[dict]:
     state_stats, env_stats = state_statistics(pre), state_statistics(pre, "observation.environment_state")
 
-    def decode(latent: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    def decode(latent: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(TCP position, first part's position, whole robot state) in the env's units."""
         out = policy.world_model.decode(latent)
-        hand = out["observation.state"][0, TCP] * state_stats[1][TCP] + state_stats[0][TCP]
+        state = (out["observation.state"][0] * state_stats[1] + state_stats[0]).numpy()
         part = out["observation.environment_state"][0, PART] * env_stats[1][PART] + env_stats[0][PART]
-        return hand.numpy(), part.numpy()
+        return state[TCP], part.numpy(), state
 
     obs, _ = env.reset(seed=seed)
     policy.reset()
@@ -49,6 +51,7 @@ def trace(policy, pre, post, env, seed: int, steps: int, every: int) -> list[dic
         if step % every == 0 or step == 1:
             aimed = policy._idm_inputs(policy._segment_step - 1)[1]  # the z_{t+1} the IDM just read
             row = {"step": step, "hand": obs["agent_pos"][TCP].copy(), "part": obs["environment_state"][PART].copy(),
+                   "state": obs["agent_pos"].copy(),
                    "believed": decode(policy._latent), "aimed": decode(aimed),
                    "segment_end": decode(policy._segment[:, -1]), "action": action[TCP].copy()}
             if policy.high_level is not None:
@@ -82,16 +85,21 @@ def main() -> None:
              "- hand: the TCP's (x, z) in cm; first part: its (x, y) in cm; believed / aimed / segment end / subgoal: "
              "decoded from the filtered latent, from the planned latent the IDM just read as z_{t+1}, from the "
              "current segment's last latent and from the first subgoal; action: the commanded (x, z) step in the "
-             "env's units (1 = 2 cm)\n\n",
+             "env's units (1 = 2 cm); hand yaw (deg) and gripper width (cm): observed / aimed\n\n",
              "| step | hand observed | believed | aimed | segment end |" + (" subgoal |" if has_subgoal else "")
-             + " action | first part observed | believed |" + (" subgoal |" if has_subgoal else "") + "\n",
-             "| --- " * (8 + 2 * has_subgoal) + "|\n"]
+             + " action | first part observed | believed |" + (" subgoal |" if has_subgoal else "")
+             + " hand yaw | gripper |\n",
+             "| --- " * (10 + 2 * has_subgoal) + "|\n"]
     for r in rows:
         hand = [cm(r["hand"], (0, 2)), cm(r["believed"][0], (0, 2)), cm(r["aimed"][0], (0, 2)),
                 cm(r["segment_end"][0], (0, 2))] + ([cm(r["subgoal"][0], (0, 2))] if has_subgoal else [])
         part = [cm(r["part"], (0, 1)), cm(r["believed"][1], (0, 1))] + ([cm(r["subgoal"][1], (0, 1))] if has_subgoal else [])
         action = f"({r['action'][0]:.2f}, {r['action'][2]:.2f})"
-        lines.append(f"| {r['step']} | " + " | ".join(hand + [action] + part) + " |\n")
+        aimed = r["aimed"][2]
+        yaw = [tilt_and_yaw_deg(q / np.linalg.norm(q))[1] for q in (r["state"][ORIENTATION], aimed[ORIENTATION])]
+        grip = f"{100 * r['state'][GRIPPER]:.1f} / {100 * aimed[GRIPPER]:.1f}"
+        lines.append(f"| {r['step']} | " + " | ".join(hand + [action] + part + [f"{yaw[0]:.0f} / {yaw[1]:.0f}", grip])
+                     + " |\n")
     append_result(MD_PATH, "".join(lines) + "\n")
 
 

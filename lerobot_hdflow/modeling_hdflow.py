@@ -650,6 +650,8 @@ class HDFlowPolicy(PreTrainedPolicy):
             "idm_targets": ("recorded consecutive latents (stage 1)" if c.idm_lookahead == 1 else
                             f"recorded consecutive latents (stage 1), refit in stage 2 on targets towards the latent "
                             f"up to {c.idm_lookahead} steps ahead"),
+            "idm_reads": ("the planned next latent" if c.idm_target_offset == 1 else
+                          f"one step towards the planned latent {c.idm_target_offset} steps ahead"),
         }
         template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
         # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub

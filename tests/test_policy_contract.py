@@ -409,6 +409,7 @@ def test_model_card_describes_hdflow(trained):
     text = str(card)
     assert "HDFlow" in text and "rectified" in text.lower() and "--policy.path" in text
     assert "EMA (decay up to 0.999) over 3 stage-2 steps" in text
+    assert "| Inverse dynamics reads at inference | the planned next latent |" in text
 
 
 @pytest.mark.parametrize(("option", "value"), [("subgoal_reached_distance", 1e6), ("plan_drift_distance", 1e-9)])
@@ -454,6 +455,8 @@ def test_idm_target_offset_reads_one_step_towards_the_latent_k_ahead(point_datas
         if offset > 1:  # the target is not the plain next latent (which offset 1, the default, reads)
             assert not torch.allclose(action, idm(z, policy._segment[:, step]))
     assert offset == 1  # the last step of a segment has only its end left to read
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "| Inverse dynamics reads at inference | one step towards the planned latent 3 steps ahead |" in card
     chunk = policy.predict_action_chunk(obs)  # open loop: action i starts from planned latent i - 1
     previous = torch.cat([policy._latent[:, None], policy._segment[:, :-1]], dim=1)
     for i in range(h):
