@@ -4,9 +4,9 @@ Runs the policy's own MPC loop (`select_action`) on one env seed and, every few 
 world model's decoder) the latents the loop works with: the filtered belief of the current observation, the planned
 latent the inverse dynamics model just aimed at, the end of the current segment and the first subgoal (which the
 segment is conditioned to end at). Next to them the observed hand (TCP) and first-part positions and the commanded
-position step, and the hand's yaw and gripper width, observed and aimed (what screwing turns and regrasps with). Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too
-slowly, a belief that decodes to a demonstration-like state the robot is not in, a segment that does not end at its
-subgoal. Appends one section to benchmarks/results/closed_loop_trace.md.
+position step, and the hand's yaw and gripper width, observed and aimed (what screwing turns and regrasps with).
+Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too slowly, a belief
+that decodes to a demonstration-like state the robot is not in, a segment that does not end at its subgoal. Appends one section to benchmarks/results/closed_loop_trace.md.
 
 Usage: python benchmarks/closed_loop_trace.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seed 10000] [--steps 80] [--every 4] [--task one_leg] [--randomness low] [--label text]
@@ -17,7 +17,8 @@ import argparse
 
 import numpy as np
 import torch
-from closed_loop_probe import add_inference_overrides, load_policy, observation_batch, state_statistics, tilt_and_yaw_deg
+from closed_loop_probe import (add_inference_overrides, load_policy, observation_batch, state_statistics,
+                               tilt_and_yaw_deg)
 from sim_bench_utils import RESULTS_DIR, TCP, append_result, command_line, header, machine_info, now
 
 from sim_envs.env import FrankaAssemblyEnv

@@ -2,8 +2,8 @@
 
 Each setting is a list of HDFlowConfig overrides that need no retraining (e.g. ``idm_target_offset=10``;
 an empty string is the checkpoint as saved). Every setting runs ``lerobot-eval --policy.path=<checkpoint>
---policy.<name>=<value> ...`` with the same env seeds and episodes, the settings two at a time (a 2-core
-machine: each eval then gets about one core). Appends one section to benchmarks/results/inference_sweep.md
+--policy.<name>=<value> ...`` with the same env seeds and episodes, ``--parallel`` settings at a time (default 2:
+on a 2-core machine each eval then gets about one core). Appends one section to benchmarks/results/inference_sweep.md
 with the commands, the machine, the date and per setting: success, phases completed per episode (the
 env rewards each completed phase with 1) and how many episodes reached each phase count.
 
@@ -26,6 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now  # noqa: E402
+
 
 def eval_command(args: argparse.Namespace, setting: str, out: Path) -> list[str]:
     overrides = [f"--policy.{item.strip()}" for item in setting.split(",") if item.strip()]
@@ -58,7 +59,7 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: str) -> 
     text = header(title, machine_info(), command_line(), started)
     text += (f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, {args.episodes} episodes per "
              f"setting, lerobot-eval seed {args.seed} (the same env seeds for every setting), batch {args.batch_size}, "
-             "two settings at a time\n\n")
+             f"{args.parallel} setting(s) at a time\n\n")
     text += "| setting | success % | phases per episode | episodes by phases completed | eval s |\n| --- | --- | --- | --- | --- |\n"
     most = max(max(r["phases"]) for r in rows)
     for r in rows:

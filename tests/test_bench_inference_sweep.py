@@ -10,7 +10,7 @@ import inference_sweep  # noqa: E402
 
 def sweep_args(**overrides):
     values = {"checkpoint": Path("ckpt"), "task": "one_leg", "randomness": "low", "episodes": 4, "batch_size": 2,
-              "seed": 10_000, "label": "", **overrides}
+              "seed": 10_000, "label": "", "parallel": 2, **overrides}
     return argparse.Namespace(**values)
 
 
@@ -30,4 +30,4 @@ def test_table_counts_episodes_by_phases_completed():
     text = inference_sweep.format_section(sweep_args(), rows, "2026-12-21T00:00:00+00:00")
     assert "| `(as saved)` | 0.0 | 1.75 | 0: 1, 1: 1, 2: 0, 3: 2, 4: 0, 5: 0 | 10 |" in text
     assert "| `idm_target_offset=5` | 25.0 | 3.00 | 0: 0, 1: 1, 2: 1, 3: 0, 4: 1, 5: 1 | 12 |" in text
-    assert "- `c1`" in text and "- `c2`" in text
+    assert "- `c1`" in text and "- `c2`" in text and "2 setting(s) at a time" in text
