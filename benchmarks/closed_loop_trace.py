@@ -6,7 +6,8 @@ latent the inverse dynamics model just aimed at, the end of the current segment 
 segment is conditioned to end at). Next to them the observed hand (TCP) and first-part positions and the commanded
 position step, and the hand's yaw and gripper width, observed and aimed (what screwing turns and regrasps with).
 Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too slowly, a belief
-that decodes to a demonstration-like state the robot is not in, a segment that does not end at its subgoal. Appends one section to benchmarks/results/closed_loop_trace.md.
+that decodes to a demonstration-like state the robot is not in, a segment that does not end at its subgoal.
+Appends one section to benchmarks/results/closed_loop_trace.md.
 
 Usage: python benchmarks/closed_loop_trace.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seed 10000] [--steps 80] [--every 4] [--task one_leg] [--randomness low] [--label text]
