@@ -2,8 +2,8 @@
 
 One config per task of the suite and observation type (``state``, ``pixels_state``) at the paper's sizes,
 plus ``one_leg_state_cpu.json`` with the CPU demo's settings (``lerobot_hdflow.demo.CPU_POLICY_FLAGS``: small
-networks, no RSSM, H = 20, the IDM's lookahead refit and read-ahead) and budget (3000 + 2000 steps). The JSON files are committed;
-edit this script and re-run it (``python configs/generate.py``) rather than editing them by hand, so
+networks, no RSSM, H = 20, the IDM's lookahead refit and read-ahead) and budget (3000 + 2000 steps). The JSON files
+are committed; edit this script and re-run it (``python configs/generate.py``) rather than editing them by hand, so
 they stay consistent (tests/test_e2e_configs.py checks that they match).
 
 What the files fix, and why:
