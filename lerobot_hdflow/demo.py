@@ -34,8 +34,8 @@ from sim_envs.record import RECORDING_INFO, observation_version_mismatch
 # - subgoals 20 steps apart (the paper's 35 x 20 subgoals outlast these 290-450-step demonstrations, planner_fit.md)
 #   and the low level re-planned from the current latent at every step with 4 Euler steps (the hand stays upright);
 # - the IDM reading one step towards the planned latent 10 steps ahead (idm_target_offset; the first planned latent
-#   alone is mostly sampling noise next to one step's motion): reading the next latent, the demo's checkpoint solved
-#   none of 10 episodes, with the read-ahead 1 of 10 (inference_sweep.md) and 2 of 50 (demo_time.md).
+#   alone is mostly sampling noise next to one step's motion): on the same 50 seeds the demo's checkpoint solves 2
+#   with it and none reading the next latent (a difference within chance; inference_sweep.md, demo_time.md).
 # Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
