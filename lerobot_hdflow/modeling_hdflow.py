@@ -548,10 +548,10 @@ class HDFlowPolicy(PreTrainedPolicy):
     def _idm_inputs(self, steps: Tensor) -> tuple[Tensor, Tensor]:
         """(z_t, z_{t+1}) for the next action of each row, `steps` actions into its segment; with
         idm_target_offset k, z_{t+1} = z_t + (z_{t+k} - z_t) / k, k shortened where the segment ends sooner."""
-        rows = torch.arange(self._segment.shape[0], device=self._segment.device)
         if self.config.idm_current_latent == "filtered":
             z_now = self._latent
         else:
+            rows = torch.arange(self._segment.shape[0], device=self._segment.device)
             z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
         return z_now, self._idm_target(z_now, steps)
 
@@ -604,8 +604,8 @@ class HDFlowPolicy(PreTrainedPolicy):
             self._start_step(self._outside_inference_mode(batch))
             self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
             previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
-            steps = [torch.full_like(self._steps_done, i) for i in range(self._segment.shape[1])]
-            targets = torch.stack([self._idm_target(previous[:, i], step) for i, step in enumerate(steps)], dim=1)
+            targets = torch.stack([self._idm_target(previous[:, i], torch.full_like(self._steps_done, i))
+                                   for i in range(self._segment.shape[1])], dim=1)
             actions = self.world_model.inverse_dynamics(previous, targets)
             self._steps_done[:] = self._segment.shape[1]
             self._segment_step[:] = self._segment.shape[1]
