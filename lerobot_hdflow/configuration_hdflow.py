@@ -23,6 +23,7 @@ VALID_IDM_CURRENT_LATENTS = ("filtered", "planned")
 VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
 VALID_STAGE1_WINDOWS = ("memory", "loader")
 VALID_IDM_EPISODES = ("all", "successful")
+VALID_SEGMENT_CLOCKS = ("segment", "subgoal")
 
 # Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
 # each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
@@ -73,7 +74,10 @@ class HDFlowConfig(PreTrainedConfig):
     is the paper's plain Algorithm 2). ``segment_replan_interval`` (off by default) adds a cheap inner
     loop: every that many steps the low level alone re-plans the segment from the current filtered latent
     towards the same first subgoal (no high-level call), so the latents the IDM tracks start from where the
-    robot really is. ``idm_current_latent`` says which latent is z_t in
+    robot really is. Such a segment still spans H steps, although the subgoal was H steps away only
+    when the high level chose it; ``segment_clock="subgoal"`` (off by default: "segment") walks a segment
+    re-planned j steps after its subgoal was chosen in the H - j steps the demonstrations took to get
+    there (linear interpolation along the planned path, `retime_segment`). ``idm_current_latent`` says which latent is z_t in
     a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent, z_{t+1} the planned
     next latent) or "planned" (open loop along the planned segment). ``idm_target_offset`` k > 1 (off by
     default) makes z_{t+1} the planned latent k steps ahead brought back to one step, z_t + (z_{t+k} - z_t) / k
@@ -224,6 +228,7 @@ class HDFlowConfig(PreTrainedConfig):
     subgoal_reached_distance: float | None = None
     plan_drift_distance: float | None = None
     segment_replan_interval: int | None = None  # None: follow each segment until the next high-level replan
+    segment_clock: str = "segment"  # "subgoal": re-planned segments reach the subgoal H steps after it was chosen
     idm_current_latent: str = "filtered"
     idm_target_offset: int = 1  # 1: the paper's planned next latent; k: one step towards the latent k steps ahead
 
@@ -254,6 +259,7 @@ class HDFlowConfig(PreTrainedConfig):
             "prediction_type": (self.prediction_type, PREDICTION_TYPES),
             "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
             "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
+            "segment_clock": (self.segment_clock, VALID_SEGMENT_CLOCKS),
         }
         for name, (value, valid) in choices.items():
             if value not in valid:
@@ -345,6 +351,9 @@ class HDFlowConfig(PreTrainedConfig):
                     f"`segment_replan_interval` must be in [1, replan_interval={self.effective_replan_interval}) "
                     f"(the high level re-plans every replan_interval steps) or None, got {self.segment_replan_interval}."
                 )
+        if self.segment_clock == "subgoal" and self.segment_replan_interval is None:
+            raise ValueError("`segment_clock=subgoal` retimes the segments the low level re-plans between high-level "
+                             "plans; set `segment_replan_interval` too (e.g. --policy.segment_replan_interval=1).")
         ddpm_high_level = self.variant in ("hdflow", "hd")
         for name in ("use_ebm_guidance", "use_manifold_projection"):
             if getattr(self, name) is None:

@@ -29,6 +29,23 @@ LOW_LEVEL_GENERATORS = ("flow", "diffusion")
 FLOW_SOURCES = ("gaussian", "held_start")
 
 
+def retime_segment(z_start: Tensor, segment: Tensor, remaining: Tensor) -> Tensor:
+    """The planned path z_start -> segment (B, H, D) walked in `remaining` (B,) steps instead of H.
+
+    Latent i of the result is the path's linear interpolation (z_start at 0, segment row q - 1 at q) at
+    (i + 1) * H / remaining; rows from `remaining` on hold the segment's last latent. `remaining` >= H
+    returns the segment unchanged.
+    """
+    b, h, _ = segment.shape
+    path = torch.cat([z_start[:, None], segment], dim=1)
+    pace = h / remaining.clamp(min=1, max=h).to(segment.dtype)
+    position = (torch.arange(1, h + 1, device=segment.device, dtype=segment.dtype)[None] * pace[:, None]).clamp(max=h)
+    below = position.floor().long().clamp(max=h - 1)
+    fraction = (position - below)[..., None]
+    rows = torch.arange(b, device=segment.device)[:, None]
+    return path[rows, below] + fraction * (path[rows, below + 1] - path[rows, below])
+
+
 class LowLevelPlanner(nn.Module):
     """Conditional generator of latent segments (B, H, D) given (z_start, z_end) (see module doc)."""
 

@@ -45,7 +45,7 @@ from .latent_dataset import (
     check_training_data,
     training_keys,
 )
-from .low_level_planner import LowLevelPlanner
+from .low_level_planner import LowLevelPlanner, retime_segment
 from .manifold_projection import ManifoldProjector
 from .weight_average import WeightAverage
 from .world_model import WorldModel
@@ -522,7 +522,10 @@ class HDFlowPolicy(PreTrainedPolicy):
         """Low level only: a new segment from the rows' current latent towards their current first subgoal."""
         z_start, to_planner = self._latent[rows], self.planner_latents
         segment = self.planning_networks()["low_level"].sample(to_planner(z_start), to_planner(self._subgoal[rows]))
-        self._store_segment(rows, z_start, to_planner.inverse(segment))
+        segment = to_planner.inverse(segment)
+        if self.config.segment_clock == "subgoal":
+            segment = retime_segment(z_start, segment, self.config.subgoal_interval - self._steps_done[rows])
+        self._store_segment(rows, z_start, segment)
 
     def _rows_to_replan_segment(self) -> Tensor:
         interval = self.config.segment_replan_interval

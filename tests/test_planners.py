@@ -6,7 +6,7 @@ import torch
 from lerobot_hdflow.diffusion import ddpm_reverse_loop
 from lerobot_hdflow.energy_model import EnergyModel
 from lerobot_hdflow.high_level_planner import HighLevelPlanner, projection_step_flags
-from lerobot_hdflow.low_level_planner import LowLevelPlanner
+from lerobot_hdflow.low_level_planner import LowLevelPlanner, retime_segment
 from lerobot_hdflow.manifold_projection import ManifoldProjector
 from lerobot_hdflow.networks import Conditioning
 
@@ -326,3 +326,21 @@ def test_low_level_diffusion_variant_and_flat_use_with_masks():
         LowLevelPlanner(D, 12, ode_method="adams")
     with pytest.raises(ValueError, match="segment must be"):
         flat.loss(traj[:, :5], zs, zg)
+
+
+def test_retime_segment_walks_a_straight_path_faster_and_holds_its_end():
+    """A segment along a straight line, walked in r of its H steps: row i sits at min((i + 1) * H / r, H)
+    steps along the line; r = H (or more) leaves the segment as planned."""
+    torch.manual_seed(0)
+    h, z_start, velocity = 6, torch.randn(3, D), torch.randn(3, 1, D)
+    segment = z_start[:, None] + torch.arange(1, h + 1)[None, :, None] * velocity
+    remaining = torch.tensor([6, 4, 1])
+    out = retime_segment(z_start, segment, remaining)
+    torch.testing.assert_close(out[0], segment[0])
+    along = (torch.arange(1, h + 1)[None] * h / remaining[:, None]).clamp(max=h)
+    torch.testing.assert_close(out, z_start[:, None] + along[..., None] * velocity)
+    assert torch.equal(out[2], segment[2, -1].expand(h, D))  # one step left: the subgoal at once
+    curved = torch.randn(1, h, D)  # a bent path is interpolated between its planned latents
+    half = retime_segment(z_start[:1], curved, torch.tensor([3]))
+    torch.testing.assert_close(half[0, :3], curved[0, 1::2])
+    torch.testing.assert_close(retime_segment(z_start[:1], curved, torch.tensor([12])), curved)

@@ -14,6 +14,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
 from lerobot_hdflow.latent_dataset import LatentDataset
+from lerobot_hdflow.low_level_planner import retime_segment
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 
 
@@ -107,6 +108,8 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"replan_interval": 50}, "replan_interval"),
         ({"segment_replan_interval": 35}, "segment_replan_interval"),
         ({"variant": "fd", "segment_replan_interval": 5}, "no subgoals"),
+        ({"segment_clock": "wall"}, "segment_clock"),
+        ({"segment_clock": "subgoal"}, "segment_replan_interval"),
         ({"projection_window": (0.7, 0.2)}, "projection_window"),
         ({"num_inference_steps": 2000}, "num_inference_steps"),
         ({"sequence_length": 1}, "sequence_length"),
@@ -308,6 +311,27 @@ def test_segment_replanning_calls_the_low_level_only_and_starts_from_the_current
     # one high-level plan at steps 0 and h; segments at 0, 2, 4, ... below h, and with the new plan at h
     assert len(high) == 2
     assert len(low) == 2 + len(range(2, h, 2))
+
+
+def test_subgoal_clock_retimes_re_planned_segments_to_reach_the_subgoal_on_time(point_dataset, trained, monkeypatch):
+    """segment_clock=subgoal: a segment re-planned j steps after the high level chose its subgoal is the low
+    level's sample walked in H - j steps; the high level's own segment (j = 0) is left as sampled."""
+    policy, pre, _, _ = trained
+    h = policy.config.subgoal_interval
+    monkeypatch.setattr(policy.config, "segment_replan_interval", 1)
+    monkeypatch.setattr(policy.config, "segment_clock", "subgoal")
+    policy.reset()
+    low_level = policy.planning_networks()["low_level"]
+    ll_sample, sampled = low_level.sample, []
+    monkeypatch.setattr(low_level, "sample", lambda *a, **k: (sampled.append(ll_sample(*a, **k)), sampled[-1])[1])
+    obs = pre(observation(point_dataset, batch_size=2))
+    for step in range(3):
+        policy.select_action(obs)
+        planned = policy.planner_latents.inverse(sampled[-1])
+        expected = retime_segment(policy._plan_start, planned, torch.full((2,), h - step)) if step else planned
+        torch.testing.assert_close(policy._segment, expected)
+        if step:
+            assert not torch.allclose(policy._segment, planned)
 
 
 def test_planners_work_on_standardised_latents(point_dataset, trained, monkeypatch):
