@@ -616,6 +616,15 @@ class HDFlowPolicy(PreTrainedPolicy):
             return actions
 
     # ------------------------------------------------------------------ Hub
+    def _segment_replanning_description(self) -> str:
+        c = self.config
+        if c.segment_replan_interval is None:
+            return "no: each segment is followed until the high level re-plans"
+        pace = (f"walked in the steps left until {c.subgoal_interval} steps after its subgoal was chosen"
+                if c.segment_clock == "subgoal"
+                else f"spanning {c.subgoal_interval} steps")
+        return f"every {c.segment_replan_interval} step(s), from the current latent to the same subgoal, {pace}"
+
     def _planner_weights_description(self) -> str:
         if self.planner_ema is None:
             return "live weights (planner_ema_decay=0)"
@@ -653,6 +662,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             "idm_targets": ("recorded consecutive latents (stage 1)" if c.idm_lookahead == 1 else
                             f"recorded consecutive latents (stage 1), refit in stage 2 on targets towards the latent "
                             f"up to {c.idm_lookahead} steps ahead"),
+            "segment_replanning": self._segment_replanning_description(),
             "idm_reads": ("the planned next latent" if c.idm_target_offset == 1 else
                           f"one step towards the planned latent {c.idm_target_offset} steps ahead"),
         }

@@ -332,6 +332,15 @@ def test_subgoal_clock_retimes_re_planned_segments_to_reach_the_subgoal_on_time(
         torch.testing.assert_close(policy._segment, expected)
         if step:
             assert not torch.allclose(policy._segment, planned)
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert ("| Low level re-planned between high-level plans | every 1 step(s), from the current latent to the same "
+            f"subgoal, walked in the steps left until {h} steps after its subgoal was chosen |") in card
+    monkeypatch.setattr(policy.config, "segment_clock", "segment")
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert f"to the same subgoal, spanning {h} steps |" in card
+    monkeypatch.setattr(policy.config, "segment_replan_interval", None)
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "| Low level re-planned between high-level plans | no: each segment is followed until the high" in card
 
 
 def test_planners_work_on_standardised_latents(point_dataset, trained, monkeypatch):
