@@ -35,7 +35,11 @@ from sim_envs.record import RECORDING_INFO, observation_version_mismatch
 #   and the low level re-planned from the current latent at every step with 4 Euler steps (the hand stays upright);
 # - the IDM reading one step towards the planned latent 10 steps ahead (idm_target_offset; the first planned latent
 #   alone is mostly sampling noise next to one step's motion): on the same 50 seeds the demo's checkpoint solves 2
-#   with it and none reading the next latent (a difference within chance; inference_sweep.md, demo_time.md).
+#   with it and none reading the next latent (a difference within chance; inference_sweep.md, demo_time.md);
+# - the high level re-planned every 10 steps and each per-step segment walked in the steps left until its subgoal's
+#   time (segment_clock; a segment sampled j steps after its subgoal was chosen still spans H steps, so without it the
+#   hand chases the subgoal at a fraction of the demonstrations' pace): 9 of 50 solved against 2 of 50 without both,
+#   on the same seeds and checkpoint (inference_sweep.md).
 # Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
@@ -48,7 +52,9 @@ CPU_POLICY_FLAGS = {
     "idm_lookahead": 20,
     "idm_target_offset": 10,
     "subgoal_interval": 20,
+    "replan_interval": 10,
     "segment_replan_interval": 1,
+    "segment_clock": "subgoal",
     "ode_solver": "euler",
     "ode_steps": 4,
     "planner_num_layers": 2,
