@@ -77,11 +77,12 @@ class HDFlowConfig(PreTrainedConfig):
     robot really is. Such a segment still spans H steps, although the subgoal was H steps away only
     when the high level chose it; ``segment_clock="subgoal"`` (off by default: "segment") walks a segment
     re-planned j steps after its subgoal was chosen in the H - j steps the demonstrations took to get
-    there (linear interpolation along the planned path, `retime_segment`). ``idm_current_latent`` says which latent is z_t in
-    a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent, z_{t+1} the planned
-    next latent) or "planned" (open loop along the planned segment). ``idm_target_offset`` k > 1 (off by
-    default) makes z_{t+1} the planned latent k steps ahead brought back to one step, z_t + (z_{t+k} - z_t) / k
-    (the targets an IDM refit with ``idm_lookahead`` >= k was trained on).
+    there (linear interpolation along the planned path, `retime_segment`). ``idm_current_latent`` says
+    which latent is z_t in a_t = IDM(z_t, z_{t+1}): "filtered" (closed loop: the current filtered latent,
+    z_{t+1} the planned next latent) or "planned" (open loop along the planned segment).
+    ``idm_target_offset`` k > 1 (off by default) makes z_{t+1} the planned latent k steps ahead brought
+    back to one step, z_t + (z_{t+k} - z_t) / k (the targets an IDM refit with ``idm_lookahead`` >= k
+    was trained on).
     """
 
     # ----- Inputs / outputs -----
