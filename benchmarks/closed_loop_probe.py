@@ -39,8 +39,8 @@ IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0)  # the action's delta quaternion (w, x,
 # HDFlowConfig fields that only shape inference (Algorithm 2's MPC loop and the samplers' solvers and guidance),
 # not the weights: overriding them needs no retraining.
 INFERENCE_SETTINGS = ("replan_interval", "subgoal_reached_distance", "plan_drift_distance", "segment_replan_interval",
-                      "idm_current_latent", "idm_target_offset", "ebm_guidance_scale", "cfg_scale", "ode_solver",
-                      "ode_steps")
+                      "segment_clock", "idm_current_latent", "idm_target_offset", "ebm_guidance_scale", "cfg_scale",
+                      "ode_solver", "ode_steps")
 
 
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:
