@@ -38,8 +38,8 @@ from sim_envs.record import RECORDING_INFO, observation_version_mismatch
 #   with it and none reading the next latent (a difference within chance; inference_sweep.md, demo_time.md);
 # - the high level re-planned every 10 steps and each per-step segment walked in the steps left until its subgoal's
 #   time (segment_clock; a segment sampled j steps after its subgoal was chosen still spans H steps, so without it the
-#   hand chases the subgoal at a fraction of the demonstrations' pace): 9 of 50 solved against 2 of 50 without both,
-#   on the same seeds and checkpoint (inference_sweep.md).
+#   hand chases the subgoal at a fraction of the demonstrations' pace): the same checkpoint solves 9 of 50 against 2
+#   of 50 without both on the seeds that chose them, 5 of 50 against 3 on 50 fresh seeds (inference_sweep.md).
 # Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
