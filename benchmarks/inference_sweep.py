@@ -27,15 +27,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now  # noqa: E402
 
-from lerobot_hdflow.demo import _bin  # noqa: E402  (the venv's console scripts, as the demo finds them)
+from lerobot_hdflow.demo import eval_command as demo_eval_command  # noqa: E402
 
 
 def eval_command(args: argparse.Namespace, setting: str, out: Path) -> list[str]:
     overrides = [f"--policy.{item.strip()}" for item in setting.split(",") if item.strip()]
-    return [_bin("lerobot-eval"), f"--policy.path={args.checkpoint}",
-            "--env.type=franka_assembly", f"--env.task={args.task}", f"--env.randomness={args.randomness}",
-            "--env.obs_type=state", f"--eval.n_episodes={args.episodes}", f"--eval.batch_size={args.batch_size}",
-            f"--output_dir={out}", "--policy.device=cpu", f"--seed={args.seed}", *overrides]
+    return demo_eval_command(args.checkpoint, args.task, args.randomness, args.episodes, args.batch_size, out, args.seed,
+                             policy_overrides=overrides)
 
 
 def run_setting(args: argparse.Namespace, index: int, setting: str) -> dict:

@@ -83,6 +83,39 @@ def run_phase(title: str, cmd: list[str], timings: dict[str, float], env: dict[s
     print(f"--- {title}: {timings[title]:.0f} s", flush=True)
 
 
+def record_command(task: str, randomness: str, successes: int, failures: int, perturbation: float, root: Path,
+                   repo_id: str, seed: int, workers: int, max_episode_steps: int | None = None) -> list[str]:
+    """Our recorder's command line for a `state` dataset with successful and failed episodes."""
+    limit = ["--max-episode-steps", str(max_episode_steps)] if max_episode_steps else []
+    return [sys.executable, "-m", "sim_envs.record", "--task", task, "--randomness", randomness, "--obs-type", "state",
+            "--successes", str(successes), "--failures", str(failures), "--root", str(root), "--repo-id", repo_id,
+            "--seed", str(seed), "--num-workers", str(workers), "--perturbation-probability", str(perturbation), *limit]
+
+
+def hdflow_policy_flags(steps: int, world_model_fraction: float) -> list[str]:
+    """lerobot-train's --policy flags of the demo's CPU recipe (CPU_POLICY_FLAGS) for a budget of `steps`."""
+    return ["--policy.type=hdflow", f"--policy.world_model_steps={int(steps * world_model_fraction)}",
+            "--policy.vision_backbone=cnn", *(f"--policy.{k}={v}" for k, v in CPU_POLICY_FLAGS.items())]
+
+
+def train_command(policy_flags: list[str], repo_id: str, data_root: Path, train_dir: Path, steps: int,
+                  batch_size: int, seed: int) -> list[str]:
+    """lerobot-train on a local dataset, on the CPU, one checkpoint at the end, nothing pushed to the Hub."""
+    return [_bin("lerobot-train"), *policy_flags, f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}",
+            f"--output_dir={train_dir}", f"--steps={steps}", f"--batch_size={batch_size}", "--policy.device=cpu",
+            "--policy.push_to_hub=false", f"--save_freq={steps}", "--log_freq=100", "--num_workers=0", f"--seed={seed}"]
+
+
+def eval_command(checkpoint: Path, task: str, randomness: str, episodes: int, batch_size: int, out: Path, seed: int,
+                 episode_length: int | None = None, policy_overrides: list[str] = ()) -> list[str]:
+    """lerobot-eval of a checkpoint on our franka_assembly env (`state` observations), on the CPU."""
+    limit = [f"--env.episode_length={episode_length}"] if episode_length else []
+    return [_bin("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=franka_assembly", f"--env.task={task}",
+            f"--env.randomness={randomness}", "--env.obs_type=state", f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={batch_size}", f"--output_dir={out}", "--policy.device=cpu", f"--seed={seed}",
+            *limit, *policy_overrides]
+
+
 def dataset_is_complete(root: Path) -> bool:
     """A LeRobotDataset the recorder finished (its metadata is written last, atomically), recorded with the
     observations the env reports now; a finished one from an older convention is an error, never overwritten."""
@@ -126,45 +159,26 @@ def main(argv: list[str] | None = None) -> dict:
     repo_id = f"local/{args.task}_{args.randomness}_demo"
     data_root = args.out / "data" / f"{args.task}_{args.randomness}_s{args.successes}_f{args.failures}_p{args.perturbation:g}"
     run_dir = args.out / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
-    episode_limit = ["--max-episode-steps", str(args.max_episode_steps)] if args.max_episode_steps else []
 
     if dataset_is_complete(data_root):
         print(f"Reusing the dataset recorded earlier at {data_root}")
     else:
-        run_phase(
-            "record",
-            [sys.executable, "-m", "sim_envs.record", "--task", args.task, "--randomness", args.randomness,
-             "--obs-type", "state", "--successes", str(args.successes), "--failures", str(args.failures),
-             "--root", str(data_root), "--repo-id", repo_id, "--seed", str(args.seed),
-             "--num-workers", str(args.workers), "--perturbation-probability", str(args.perturbation), *episode_limit],
-            timings, env,
-        )
+        run_phase("record", record_command(args.task, args.randomness, args.successes, args.failures, args.perturbation,
+                                           data_root, repo_id, args.seed, args.workers, args.max_episode_steps),
+                  timings, env)
 
     train_dir = run_dir / "train"
-    policy_flags = [f"--policy.{k}={v}" for k, v in CPU_POLICY_FLAGS.items()]
+    policy_flags = hdflow_policy_flags(args.steps, args.world_model_fraction)
     policy_flags += [f"--policy.{flag}" for flag in args.policy_flag]
-    run_phase(
-        "train",
-        [_bin("lerobot-train"), "--policy.type=hdflow", f"--dataset.repo_id={repo_id}",
-         f"--dataset.root={data_root}", f"--output_dir={train_dir}", f"--steps={args.steps}",
-         f"--policy.world_model_steps={int(args.steps * args.world_model_fraction)}",
-         f"--batch_size={args.batch_size}", "--policy.vision_backbone=cnn", "--policy.device=cpu",
-         "--policy.push_to_hub=false", f"--save_freq={args.steps}", "--log_freq=100", "--num_workers=0",
-         f"--seed={args.seed}", *policy_flags],
-        timings, env,
-    )
+    run_phase("train", train_command(policy_flags, repo_id, data_root, train_dir, args.steps, args.batch_size, args.seed),
+              timings, env)
 
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     eval_dir = run_dir / "eval"
-    eval_limit = [f"--env.episode_length={args.eval_episode_length}"] if args.eval_episode_length else []
-    run_phase(
-        "eval",
-        [_bin("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=franka_assembly",
-         f"--env.task={args.task}", f"--env.randomness={args.randomness}", "--env.obs_type=state",
-         f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.workers, args.eval_episodes)}",
-         f"--output_dir={eval_dir}", "--policy.device=cpu", f"--seed={args.seed + 10_000}", *eval_limit],
-        timings, env,
-    )
+    run_phase("eval", eval_command(checkpoint, args.task, args.randomness, args.eval_episodes,
+                                   min(args.workers, args.eval_episodes), eval_dir, args.seed + 10_000,
+                                   args.eval_episode_length),
+              timings, env)
 
     info = json.loads((eval_dir / "eval_info.json").read_text())
     success = info["overall"]["pc_success"]

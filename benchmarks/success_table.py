@@ -1,0 +1,408 @@
+"""The paper's success tables on our suite: HDFlow against LeRobot's baselines and against its own variants.
+
+Every table is one command. It records the `state` dataset of each task/level cell once (the demo's recorder and
+settings; a complete recording is reused, never overwritten), trains every method on it through `lerobot-train` with
+the same step budget, batch size and seed, evaluates every checkpoint through `lerobot-eval` on the same env seeds
+and number of episodes, and writes to ``--results-dir`` (default benchmarks/results/success_table/):
+
+- ``<table>.md``: the table in the paper's layout (methods x task/level: success % with its 95% Wilson interval and
+  the episodes solved), phases completed per episode, the budgets, every command, machine and date (appended:
+  earlier sections stay); the same section replaces this table's block in benchmarks/results/README.md;
+- ``<table>/<task>_<level>/<method>.json``: each evaluation's raw eval_info.json;
+- PNG plots: ``<table>_success.png`` (bars with intervals); ``planner_latency_vs_success.png`` (planner table);
+  ``main_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
+  planned_subgoals.py).
+
+Tables (methods and default cells; ``--methods`` and ``--cells`` choose others):
+
+- ``main``: HDFlow, LeRobot's Diffusion Policy (``diffusion``) and ACT (``act``), plain behaviour cloning
+  (``bc_mlp``, ours: LeRobot has none), and HDFlow's variants hd, hf, fd; one_leg and lamp at low and med.
+- ``planner``: hdflow, hd, hf, fd with success and ms per planning step (the paper's "Choice of Generative Model",
+  on lamp low).
+- ``ablation``: HDFlow with its components removed one after another, as in the paper: manifold projection, then
+  EBM guidance, then the contrastive world-model loss (one_leg and lamp, low).
+- ``subgoals``: HDFlow with K subgoals over the same plan span (H = span / K; ``--subgoal-counts``).
+
+Sizes and settings. HDFlow runs the demo's CPU recipe (lerobot_hdflow.demo.CPU_POLICY_FLAGS); its variants change
+only what the variant needs. LeRobot's baselines keep their defaults (optimiser, schedule, horizons) except the sizes
+below, scaled for a 2-core CPU like HDFlow's, and Diffusion Policy samples with DDIM in 10 steps (100 DDPM steps per
+8 actions on the CPU would take hours per table); ACT's chunk is 20 steps (2 s at the recordings' 10 fps, as ACT's
+100 at 50 Hz). ``--method-flag METHOD:NAME=VALUE`` changes any of them. Evaluation seeds (``--eval-seed``, default
+30000) are disjoint from the seeds HDFlow's CPU recipe was chosen on (10000, 20000: inference_sweep.md).
+
+    python benchmarks/success_table.py main                                  # the 2 x 2 grid, all methods
+    python benchmarks/success_table.py planner --cells one_leg:low --episodes 20
+    python benchmarks/success_table.py main --methods hdflow,act --steps 2000 --episodes 10
+
+A cell whose checkpoint or evaluation exists under ``--out`` with the same command is reused, so an interrupted
+table resumes; one made by another command is an error (pass another --out), never overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now  # noqa: E402
+
+from lerobot_hdflow.demo import (  # noqa: E402
+    CPU_POLICY_FLAGS,
+    dataset_is_complete,
+    eval_command,
+    hdflow_policy_flags,
+    record_command,
+    train_command,
+)
+
+Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a success probability from `successes` of `n` Bernoulli trials."""
+    if n < 1 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n and n >= 1, got {successes} of {n}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A row of a table: how lerobot-train is told to build the policy."""
+
+    name: str  # folder and --methods name
+    label: str  # the table's row label
+    policy: dict = field(default_factory=dict)  # --policy.NAME=VALUE (hdflow: on top of the CPU recipe)
+    hdflow: bool = False
+
+    def policy_flags(self, steps: int, world_model_fraction: float, extra: list[str]) -> list[str]:
+        flags = hdflow_policy_flags(steps, world_model_fraction) if self.hdflow else []
+        drop = {k for k, v in self.policy.items() if v is None}  # None: back to the config's default
+        flags = [f for f in flags if f.removeprefix("--policy.").split("=")[0] not in drop]
+        flags += [f"--policy.{k}={v}" for k, v in self.policy.items() if v is not None]
+        return flags + [f"--policy.{e}" for e in extra]
+
+
+def hdflow_method(name: str, label: str, **overrides) -> Method:
+    return Method(name, label, overrides, hdflow=True)
+
+
+def subgoal_method(k: int) -> Method:
+    """HDFlow with K subgoals over the CPU recipe's plan span K x H (H = span / K, at least 1)."""
+    span = 20 * CPU_POLICY_FLAGS["subgoal_interval"]  # the config's default K = 20
+    h = max(1, round(span / k))
+    return hdflow_method(f"hdflow-K{k}", f"HDFlow, K = {k} (H = {h})", num_subgoals=k, subgoal_interval=h,
+                         replan_interval=min(CPU_POLICY_FLAGS["replan_interval"], h),
+                         idm_target_offset=min(CPU_POLICY_FLAGS["idm_target_offset"], h))
+
+
+METHODS = {m.name: m for m in [
+    hdflow_method("hdflow", "HDFlow (ours)"),
+    hdflow_method("hd", "HD: hierarchical diffusion", variant="hd"),
+    hdflow_method("hf", "HF: hierarchical flow", variant="hf"),
+    # fd has no subgoals to re-plan segments towards: it re-plans its whole flat trajectory every replan_interval.
+    hdflow_method("fd", "FD: flat diffusion", variant="fd", segment_replan_interval=None, segment_clock=None),
+    Method("diffusion", "Diffusion Policy (LeRobot `diffusion`)",
+           {"type": "diffusion", "down_dims": "[64,128,256]", "noise_scheduler_type": "DDIM", "num_inference_steps": 10}),
+    Method("act", "ACT (LeRobot `act`)",
+           {"type": "act", "dim_model": 128, "n_heads": 4, "dim_feedforward": 512, "n_encoder_layers": 2,
+            "chunk_size": 20, "n_action_steps": 20}),
+    Method("bc_mlp", "BC (MLP, `bc_mlp`)", {"type": "bc_mlp"}),
+    hdflow_method("hdflow-no-projection", "w/o manifold projection", use_manifold_projection=False),
+    hdflow_method("hdflow-no-ebm", "w/o manifold-aware EBM (nor projection)", use_manifold_projection=False,
+                  use_ebm_guidance=False),
+    hdflow_method("hdflow-no-contrastive", "w/o contrastive WM (nor EBM, projection)", use_manifold_projection=False,
+                  use_ebm_guidance=False, contrastive_weight=0),
+]}
+
+TABLES = {
+    "main": (["hdflow", "hd", "hf", "fd", "diffusion", "act", "bc_mlp"],
+             ["one_leg:low", "one_leg:med", "lamp:low", "lamp:med"]),
+    "planner": (["hdflow", "hd", "hf", "fd"], ["lamp:low"]),
+    "ablation": (["hdflow", "hdflow-no-projection", "hdflow-no-ebm", "hdflow-no-contrastive"],
+                 ["one_leg:low", "lamp:low"]),
+    "subgoals": (None, ["one_leg:low", "lamp:low"]),  # methods from --subgoal-counts
+}
+
+
+def resolve_methods(table: str, names: str | None, subgoal_counts: list[int]) -> list[Method]:
+    if names is None and table == "subgoals":
+        return [subgoal_method(k) for k in subgoal_counts]
+    chosen = []
+    for name in (names.split(",") if names else TABLES[table][0]):
+        if re.fullmatch(r"hdflow-K\d+", name):
+            chosen.append(subgoal_method(int(name.removeprefix("hdflow-K"))))
+        elif name in METHODS:
+            chosen.append(METHODS[name])
+        else:
+            raise SystemExit(f"unknown method {name!r}; known: {sorted(METHODS)} or hdflow-K<number of subgoals>")
+    return chosen
+
+
+def parse_cells(text: str) -> list[tuple[str, str]]:
+    cells = []
+    for item in text.split(","):
+        task, sep, level = item.strip().partition(":")
+        if not sep or level not in ("low", "med", "high"):
+            raise SystemExit(f"--cells wants task:level items (level low, med or high), got {item!r}")
+        cells.append((task, level))
+    return cells
+
+
+def method_flags(specs: list[str]) -> dict[str, list[str]]:
+    flags: dict[str, list[str]] = {}
+    for spec in specs:
+        name, sep, flag = spec.partition(":")
+        if not sep or "=" not in flag:
+            raise SystemExit(f"--method-flag wants METHOD:NAME=VALUE, got {spec!r}")
+        flags.setdefault(name, []).append(flag)
+    return flags
+
+
+@dataclass
+class Run:
+    """One method on one cell: its training and evaluation folders and commands."""
+
+    method: Method
+    task: str
+    level: str
+    train_dir: Path
+    eval_dir: Path
+    train_cmd: list[str]
+    eval_cmd: list[str]
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.train_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+def data_root(args: argparse.Namespace, task: str, level: str) -> Path:
+    return args.data_dir / f"{task}_{level}_s{args.successes}_f{args.failures}_p{args.perturbation:g}"
+
+
+def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]) -> list[Run]:
+    runs, extra = [], method_flags(args.method_flag)
+    for task, level in cells:
+        root = data_root(args, task, level)
+        for method in methods:
+            base = args.out / "runs" / f"{task}_{level}" / f"{method.name}_steps{args.steps}_bs{args.batch_size}_seed{args.seed}"
+            train_dir = base / "train"
+            flags = method.policy_flags(args.steps, args.world_model_fraction, extra.get(method.name, []))
+            train_cmd = train_command(flags, f"local/{task}_{level}_bench", root, train_dir, args.steps,
+                                      args.batch_size, args.seed)
+            length = f"_len{args.episode_length}" if args.episode_length else ""
+            eval_dir = base / f"eval_ep{args.episodes}_seed{args.eval_seed}{length}"
+            eval_cmd = eval_command(train_dir / "checkpoints" / "last" / "pretrained_model", task, level,
+                                    args.episodes, args.eval_batch_size, eval_dir, args.eval_seed, args.episode_length)
+            runs.append(Run(method, task, level, train_dir, eval_dir, train_cmd, eval_cmd))
+    return runs
+
+
+def run_logged(cmd: list[str], done: Path, folder: Path, log: Path, env: dict) -> float:
+    """Run `cmd` unless `done` exists from the same command (then 0 s); its output goes to `log`."""
+    stamp = folder.parent / f"{folder.name}.command"
+    text = shlex.join(cmd)
+    if done.exists():
+        if stamp.is_file() and stamp.read_text() == text:
+            return 0.0
+        raise SystemExit(f"{folder} was made by another command than\n  {text}\npass a fresh --out to run this one.")
+    if folder.exists():
+        raise SystemExit(f"{folder} exists but is incomplete (an interrupted run?); delete it to run it again.")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(text)
+    start = time.perf_counter()
+    with log.open("w") as out:
+        result = subprocess.run(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+    if result.returncode != 0:
+        raise SystemExit(f"exit {result.returncode}: {text}\nsee {log}")
+    return time.perf_counter() - start
+
+
+def shown(cmd: list[str]) -> str:
+    """A command as the tables print it: the console script by name, not by its venv path."""
+    return shlex.join([Path(cmd[0]).name, *cmd[1:]])
+
+
+def execute(run: Run, env: dict) -> dict:
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: training", flush=True)
+    train_s = run_logged(run.train_cmd, run.checkpoint, run.train_dir, run.train_dir.parent / "train.log", env)
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: evaluating", flush=True)
+    info_path = run.eval_dir / "eval_info.json"
+    eval_s = run_logged(run.eval_cmd, info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log", env)
+    info = json.loads(info_path.read_text())
+    successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+    phases = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: {sum(successes)} of {len(successes)} solved", flush=True)
+    return {"method": run.method.name, "label": run.method.label, "task": run.task, "level": run.level,
+            "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
+            "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": info["overall"]["eval_s"] / len(successes),
+            "train_command": shown(run.train_cmd), "eval_command": shown(run.eval_cmd),
+            "eval_info": str(info_path), "checkpoint": str(run.checkpoint)}
+
+
+def cell_name(task: str, level: str) -> str:
+    return f"{task} {level}"
+
+
+def success_text(row: dict) -> str:
+    low, high = wilson_interval(row["successes"], row["episodes"])
+    rate = 100 * row["successes"] / row["episodes"]
+    return f"{rate:.0f} [{100 * low:.0f}, {100 * high:.0f}] ({row['successes']}/{row['episodes']})"
+
+
+def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
+                  latency_ms: dict[str, float] | None = None) -> str:
+    """The success table (methods x cells), then phases completed per episode; planner table: + ms per step."""
+    by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
+    names = [cell_name(*c) for c in cells]
+    extra = ["ms per planning step", "eval s per episode"] if latency_ms is not None else []
+    text = "| method | " + " | ".join(names + extra) + " |\n" + "| --- " * (1 + len(names) + len(extra)) + "|\n"
+    for m in methods:
+        cols = [success_text(by_key[(m.name, *c)]) for c in cells]
+        if latency_ms is not None:
+            per_episode = statistics.fmean(by_key[(m.name, *c)]["eval_s_per_episode"] for c in cells)
+            ms = latency_ms.get(m.name)  # HDFlow checkpoints only
+            cols += ["n/a" if ms is None else f"{ms:.0f}", f"{per_episode:.0f}"]
+        text += f"| {m.label} | " + " | ".join(cols) + " |\n"
+    text += "\nSuccess %, its 95% Wilson interval and the episodes solved.\n\nPhases completed per episode (the env " \
+            "rewards each completed assembly phase with 1):\n\n"
+    text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
+    for m in methods:
+        text += f"| {m.label} | " + " | ".join(f"{by_key[(m.name, *c)]['phases']:.2f}" for c in cells) + " |\n"
+    return text + "\n"
+
+
+def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
+                   started: str, latency_ms: dict[str, float] | None, plots: list[Path]) -> str:
+    text = header(f"Success table `{args.table}`{': ' + args.label if args.label else ''}", machine_info(),
+                  command_line(), started)
+    text += (f"- budget: {args.steps} lerobot-train steps at batch {args.batch_size}, training seed {args.seed} "
+             f"(HDFlow: {args.world_model_fraction:g} of the steps for stage 1); {args.episodes} lerobot-eval "
+             f"episodes per cell, seed {args.eval_seed} (the same env seeds for every method), "
+             f"episode limit {args.episode_length or 'the task default'}\n"
+             f"- data: {args.successes} successful + {args.failures} failed `state` demonstrations per cell, "
+             f"perturbation {args.perturbation:g} (the demo's recorder), under `{args.data_dir}`\n"
+             f"- {args.parallel} run(s) at a time; training and evaluation took "
+             f"{sum(r['train_s'] + r['eval_s'] for r in rows):.0f} s summed over the runs (reused runs count 0)\n\n")
+    if latency_ms is not None:
+        text += (f"ms per planning step: median of {args.latency_repeats} re-plans (high level + segment; fd: its flat "
+                 "trajectory) from the first observation of the first evaluation seed, one thread, nothing else "
+                 "running; eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
+                 "parallel).\n\n")
+    text += format_tables(rows, methods, cells, latency_ms)
+    text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
+    text += "Commands:\n\n" + "".join(f"- `{r['train_command']}`\n- `{r['eval_command']}`\n" for r in rows) + "\n"
+    return text
+
+
+def replace_readme_block(readme: Path, table: str, section: str, folder: str) -> None:
+    """Put `section` (its images in `folder`, next to `readme`) between this table's markers in the results README
+    (appended when it has none yet)."""
+    begin, end = f"<!-- success_table:{table} -->", f"<!-- /success_table:{table} -->"
+    block = f"{begin}\n{section.replace('](', f']({folder}/')}{end}\n"
+    text = readme.read_text() if readme.is_file() else ""
+    if begin in text and end in text:
+        text = text[: text.index(begin)] + block + text[text.index(end) + len(end) + 1:]
+    else:
+        text += ("\n" if text else "") + block
+    readme.write_text(text)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("table", choices=sorted(TABLES))
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: the table's)")
+    p.add_argument("--cells", default=None, help="comma-separated task:level cells (default: the table's)")
+    p.add_argument("--subgoal-counts", default="10,20,30", help="K values of the subgoals table")
+    p.add_argument("--method-flag", action="append", default=[], metavar="METHOD:NAME=VALUE",
+                   help="extra --policy.NAME=VALUE for one method's lerobot-train, repeatable")
+    p.add_argument("--steps", type=int, default=5000, help="lerobot-train steps of every method")
+    p.add_argument("--world-model-fraction", type=float, default=0.6, help="HDFlow: share of --steps for stage 1")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--seed", type=int, default=0, help="training (and recording) seed")
+    p.add_argument("--episodes", type=int, default=50, help="lerobot-eval episodes per cell")
+    p.add_argument("--eval-seed", type=int, default=30_000)
+    p.add_argument("--eval-batch-size", type=int, default=1)
+    p.add_argument("--episode-length", type=int, default=None, help="eval episode limit (default: the task's)")
+    p.add_argument("--successes", type=int, default=200, help="successful demonstrations recorded per cell")
+    p.add_argument("--failures", type=int, default=50, help="failed demonstrations recorded per cell")
+    p.add_argument("--perturbation", type=float, default=0.3, help="the recorder's --perturbation-probability")
+    p.add_argument("--max-episode-steps", type=int, default=None, help="recorded episode limit (default: task's)")
+    p.add_argument("--parallel", type=int, default=2, help="runs (training + evaluation) at a time")
+    p.add_argument("--latency-repeats", type=int, default=5)
+    p.add_argument("--trace-steps", type=int, default=None, help="planned-subgoals plot: episode steps (default: all)")
+    p.add_argument("--data-dir", type=Path, default=Path("outputs/bench_success/data"),
+                   help="recordings (e.g. outputs/demo/data to reuse the demo's)")
+    p.add_argument("--out", type=Path, default=Path("outputs/bench_success"))
+    p.add_argument("--results-dir", type=Path, default=RESULTS_DIR / "success_table")
+    p.add_argument("--label", default="")
+    args = p.parse_args(argv)
+    if min(args.steps, args.episodes, args.batch_size, args.parallel) < 1:
+        raise SystemExit("--steps, --episodes, --batch-size and --parallel must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = parse_args(argv)
+    counts = [int(k) for k in args.subgoal_counts.split(",")]
+    methods = resolve_methods(args.table, args.methods, counts)
+    cells = parse_cells(args.cells) if args.cells else parse_cells(",".join(TABLES[args.table][1]))
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    started = now()
+    for task, level in cells:
+        root = data_root(args, task, level)
+        if not dataset_is_complete(root):
+            print(f"[{now()}] recording {root}", flush=True)
+            cmd = record_command(task, level, args.successes, args.failures, args.perturbation, root,
+                                 f"local/{task}_{level}_bench", args.seed, args.parallel, args.max_episode_steps)
+            if subprocess.run(cmd, env=env).returncode != 0:
+                raise SystemExit(f"recording failed: {shlex.join(cmd)}")
+    runs = plan_runs(args, methods, cells)
+    with ThreadPoolExecutor(args.parallel) as pool:
+        rows = list(pool.map(lambda run: execute(run, env), runs))
+
+    import success_figures as figures  # noqa: PLC0415  (matplotlib and the env only once there is something to draw)
+
+    out = args.results_dir
+    (out / args.table).mkdir(parents=True, exist_ok=True)
+    for row in rows:
+        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}.json"
+        raw.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(row["eval_info"], raw)
+    latency_ms = None
+    plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_success.png")]
+    if args.table == "planner":
+        latency_ms = {m.name: figures.planning_ms(next(Path(r["checkpoint"]) for r in rows if r["method"] == m.name),
+                                                cells[0][0], cells[0][1], args.eval_seed, args.latency_repeats)
+                      for m in methods if m.hdflow}
+        plots.append(figures.latency_vs_success(rows, methods, latency_ms, out / "planner_latency_vs_success.png"))
+    if args.table == "main" and "hdflow" in {m.name for m in methods}:
+        first = next(r for r in rows if r["method"] == "hdflow")
+        plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
+                                              args.trace_steps, out / "main_planned_subgoals.png"))
+    section = format_section(args, rows, methods, cells, started, latency_ms, plots)
+    print(section)
+    with (out / f"{args.table}.md").open("a") as f:
+        f.write(section)
+    replace_readme_block(out.parent / "README.md", args.table, section, out.name)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
