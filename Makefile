@@ -11,8 +11,9 @@ RUN_ENV := HF_HUB_OFFLINE=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl TOKENIZERS_PARAL
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
 DATASETS_ARGS ?=
+BENCH_ARGS ?= main
 
-.PHONY: venv system-deps test demo datasets clean-venv
+.PHONY: venv system-deps test demo datasets bench-success clean-venv
 
 venv: $(STAMP)
 
@@ -47,6 +48,12 @@ demo: $(STAMP)
 # skipped. Options via DATASETS_ARGS (python -m sim_envs.datasets --help), e.g. DATASETS_ARGS=--cabinet-high.
 datasets: $(STAMP)
 	$(RUN_ENV) OMP_NUM_THREADS=1 $(PY) -m sim_envs.datasets $(DATASETS_ARGS)
+
+# The paper's success tables on our suite (benchmarks/success_table.py --help): every method trained and evaluated
+# through lerobot-train / lerobot-eval on the same data, budget and seeds. BENCH_ARGS picks the table and budgets,
+# e.g. BENCH_ARGS="planner --cells one_leg:low --episodes 20". Results in benchmarks/results/success_table/.
+bench-success: $(STAMP)
+	$(RUN_ENV) OMP_NUM_THREADS=1 $(PY) benchmarks/success_table.py $(BENCH_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

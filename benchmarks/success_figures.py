@@ -41,7 +41,8 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
     for i, m in enumerate(methods):
         stats = [_rate_and_errors(by_key[(m.name, *c)]) for c in cells]
         x = np.arange(len(cells)) + (i - (len(methods) - 1) / 2) * width
-        ax.bar(x, [s[0] for s in stats], width, yerr=np.array([s[1] for s in stats]).T, capsize=3, label=m.label)
+        errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
+        ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label)
     ax.set_xticks(np.arange(len(cells)), [f"{t}\n{level}" for t, level in cells])
     ax.set_ylabel("success % (95% interval)")
     ax.set_ylim(0, 100)

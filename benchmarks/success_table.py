@@ -58,6 +58,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now  # noqa: E402
 
+from lerobot_hdflow.configuration_hdflow import HDFlowConfig  # noqa: E402
 from lerobot_hdflow.demo import (  # noqa: E402
     CPU_POLICY_FLAGS,
     dataset_is_complete,
@@ -104,11 +105,11 @@ def hdflow_method(name: str, label: str, **overrides) -> Method:
 
 def subgoal_method(k: int) -> Method:
     """HDFlow with K subgoals over the CPU recipe's plan span K x H (H = span / K, at least 1)."""
-    span = 20 * CPU_POLICY_FLAGS["subgoal_interval"]  # the config's default K = 20
+    span = HDFlowConfig.num_subgoals * CPU_POLICY_FLAGS["subgoal_interval"]
     h = max(1, round(span / k))
-    return hdflow_method(f"hdflow-K{k}", f"HDFlow, K = {k} (H = {h})", num_subgoals=k, subgoal_interval=h,
-                         replan_interval=min(CPU_POLICY_FLAGS["replan_interval"], h),
-                         idm_target_offset=min(CPU_POLICY_FLAGS["idm_target_offset"], h))
+    # What the recipe sets in steps is capped at H: each must stay within one segment.
+    capped = {name: min(CPU_POLICY_FLAGS[name], h) for name in ("replan_interval", "idm_target_offset", "idm_lookahead")}
+    return hdflow_method(f"hdflow-K{k}", f"HDFlow, K = {k} (H = {h})", num_subgoals=k, subgoal_interval=h, **capped)
 
 
 METHODS = {m.name: m for m in [

@@ -1,0 +1,139 @@
+"""benchmarks/success_table.py: intervals, method flags, tables, resuming, and the harness end to end at a tiny budget."""
+
+import json
+import math
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import draccus
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import success_table  # noqa: E402
+
+from lerobot_hdflow.configuration_hdflow import HDFlowConfig  # noqa: E402
+from lerobot_hdflow.demo import CPU_POLICY_FLAGS  # noqa: E402
+
+Z2 = success_table.Z_95 ** 2
+METHOD_LABELS = {name: m.label for name, m in success_table.METHODS.items()}
+
+
+def test_wilson_interval_matches_its_closed_forms():
+    assert success_table.wilson_interval(0, 10) == pytest.approx((0.0, Z2 / (10 + Z2)))
+    assert success_table.wilson_interval(10, 10) == pytest.approx((10 / (10 + Z2), 1.0))
+    low, high = success_table.wilson_interval(25, 50)
+    assert (low + high) / 2 == pytest.approx(0.5) and high - low == pytest.approx(
+        2 * success_table.Z_95 * math.sqrt(0.25 / 50 + Z2 / (4 * 50**2)) / (1 + Z2 / 50))
+    assert success_table.wilson_interval(9, 20) == pytest.approx((0.2582, 0.6579), abs=1e-4)
+    with pytest.raises(ValueError):
+        success_table.wilson_interval(3, 2)
+
+
+def config_of(method: success_table.Method) -> HDFlowConfig:
+    """The HDFlowConfig that a method's lerobot-train flags build, parsed as lerobot-train parses them (draccus)."""
+    flags = [f"--{f.removeprefix('--policy.')}" for f in method.policy_flags(5000, 0.6, []) if f != "--policy.type=hdflow"]
+    return draccus.parse(HDFlowConfig, args=[*flags, "--device=cpu"])
+
+
+@pytest.mark.parametrize("name", [n for n, m in success_table.METHODS.items() if m.hdflow] + ["hdflow-K10", "hdflow-K30"])
+def test_every_hdflow_row_is_a_valid_config_that_differs_from_the_recipe_only_where_named(name):
+    method = success_table.resolve_methods("main", name, [])[0]
+    config = config_of(method)
+    assert config.world_model_steps == 3000
+    for key, value in CPU_POLICY_FLAGS.items():
+        expected = method.policy.get(key, value)
+        assert getattr(config, key) == (getattr(HDFlowConfig, key) if expected is None else expected), key
+
+
+def test_rows_name_their_variants_and_k_spans_the_same_plan():
+    assert config_of(success_table.METHODS["fd"]).variant == "fd"
+    assert config_of(success_table.METHODS["hdflow-no-contrastive"]).contrastive_weight == 0
+    for k in (10, 20, 30):
+        config = config_of(success_table.subgoal_method(k))
+        assert config.num_subgoals == k and abs(config.num_subgoals * config.subgoal_interval - 400) <= k / 2
+    baseline = success_table.METHODS["act"].policy_flags(100, 0.6, ["chunk_size=10"])
+    assert baseline[0] == "--policy.type=act" and baseline[-1] == "--policy.chunk_size=10"
+    with pytest.raises(SystemExit, match="unknown method"):
+        success_table.resolve_methods("main", "hdflow,nope", [])
+
+
+def test_table_has_intervals_episodes_and_phases_per_cell():
+    methods = [success_table.METHODS["hdflow"], success_table.METHODS["bc_mlp"]]
+    cells = [("one_leg", "low"), ("lamp", "low")]
+    rows = [{"method": m.name, "task": t, "level": lv, "successes": s, "episodes": 20, "phases": p,
+             "eval_s_per_episode": 10.0}
+            for (m, (t, lv)), s, p in zip([(m, c) for m in methods for c in cells], [9, 0, 0, 20], [3.5, 1, 0.25, 4])]
+    text = success_table.format_tables(rows, methods, cells)
+    assert "| method | one_leg low | lamp low |" in text
+    assert "| HDFlow (ours) | 45 [26, 66] (9/20) | 0 [0, 16] (0/20) |" in text
+    assert "| BC (MLP, `bc_mlp`) | 0 [0, 16] (0/20) | 100 [84, 100] (20/20) |" in text
+    assert "| HDFlow (ours) | 3.50 | 1.00 |" in text and "| BC (MLP, `bc_mlp`) | 0.25 | 4.00 |" in text
+    planner = success_table.format_tables(rows, methods, cells, latency_ms={"hdflow": 88.4})
+    assert "| HDFlow (ours) | 45 [26, 66] (9/20) | 0 [0, 16] (0/20) | 88 | 10 |" in planner
+    assert "| BC (MLP, `bc_mlp`) | 0 [0, 16] (0/20) | 100 [84, 100] (20/20) | n/a | 10 |" in planner
+
+
+def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("# Results\n\nintro\n")
+    success_table.replace_readme_block(readme, "main", "first ![p](main_success.png)\n", "success_table")
+    success_table.replace_readme_block(readme, "planner", "planner table\n", "success_table")
+    success_table.replace_readme_block(readme, "main", "second\n", "success_table")
+    text = readme.read_text()
+    assert text.startswith("# Results\n\nintro\n") and "first" not in text and "planner table" in text
+    assert text.count("<!-- success_table:main -->") == 1 and "second" in text
+    success_table.replace_readme_block(readme, "main", "third ![p](main_success.png)\n", "success_table")
+    assert "](success_table/main_success.png)" in readme.read_text()
+
+
+def test_a_run_is_reused_only_when_its_command_is_the_same(tmp_path):
+    folder, log = tmp_path / "train", tmp_path / "train.log"
+    cmd = [sys.executable, "-c", f"import pathlib; pathlib.Path({str(folder)!r}).mkdir(); "
+                                 f"pathlib.Path({str(folder / 'done')!r}).write_text('x')"]
+    assert success_table.run_logged(cmd, folder / "done", folder, log, {}) > 0
+    assert success_table.run_logged(cmd, folder / "done", folder, log, {}) == 0.0  # reused
+    with pytest.raises(SystemExit, match="another command"):
+        success_table.run_logged([*cmd[:2], cmd[2] + " "], folder / "done", folder, log, {})
+    (folder / "done").unlink()
+    with pytest.raises(SystemExit, match="incomplete"):
+        success_table.run_logged(cmd, folder / "done", folder, log, {})
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
+    """Recording, lerobot-train and lerobot-eval of a method pair, the files each table writes, and a planner
+    table that reuses the main table's HDFlow run."""
+    common = ["--cells", "one_leg:low", "--steps", "4", "--batch-size", "4", "--episodes", "2", "--episode-length",
+              "20", "--successes", "2", "--failures", "1", "--perturbation", "0", "--max-episode-steps", "400",
+              "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+              "--results-dir", str(tmp_path / "results" / "success_table"),
+              # HDFlow's and FD's DDPM in 10 steps instead of 100: a test needs the harness, not good plans
+              "--method-flag", "hdflow:num_inference_steps=10", "--method-flag", "fd:num_inference_steps=10"]
+    rows = success_table.main(["main", "--methods", "hdflow,bc_mlp", "--trace-steps", "12", *common])
+    results = tmp_path / "results" / "success_table"
+    assert [(r["method"], r["episodes"]) for r in rows] == [("hdflow", 2), ("bc_mlp", 2)]
+    for row in rows:
+        raw = json.loads((results / "main" / "one_leg_low" / f"{row['method']}.json").read_text())
+        assert raw == json.loads(Path(row["eval_info"]).read_text()) and raw["overall"]["n_episodes"] == 2
+        assert shlex.split(row["train_command"])[0] == "lerobot-train" and "--steps=4" in row["train_command"]
+        assert "--seed=30000" in row["eval_command"] and "--eval.n_episodes=2" in row["eval_command"]
+    table = (results / "main.md").read_text()
+    for row in rows:
+        assert re.search(rf"\| {re.escape(METHOD_LABELS[row['method']])} \| \d+ \[\d+, \d+\] \({row['successes']}/2\) \|", table)
+    for png in ("main_success.png", "main_planned_subgoals.png"):
+        assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    planner = success_table.main(["planner", "--methods", "hdflow,fd", "--latency-repeats", "2", *common])
+    assert planner[0]["train_s"] == 0.0 and planner[0]["eval_s"] == 0.0  # the main table's HDFlow run, reused
+    assert planner[1]["train_s"] > 0
+    section = (results / "planner.md").read_text()
+    line = next(x for x in section.splitlines() if x.startswith("| FD: flat diffusion | "))
+    assert float(line.split("|")[3]) > 0  # ms per planning step
+    assert (results / "planner_latency_vs_success.png").is_file()
+    readme = (results.parent / "README.md").read_text()
+    assert "<!-- success_table:main -->" in readme and "<!-- success_table:planner -->" in readme
+    assert "](success_table/planner_latency_vs_success.png)" in readme
