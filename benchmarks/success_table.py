@@ -183,13 +183,10 @@ class Run:
     task: str
     level: str
     train_dir: Path
+    checkpoint: Path
     eval_dir: Path
     train_cmd: list[str]
     eval_cmd: list[str]
-
-    @property
-    def checkpoint(self) -> Path:
-        return self.train_dir / "checkpoints" / "last" / "pretrained_model"
 
 
 def data_root(args: argparse.Namespace, task: str, level: str) -> Path:
@@ -208,9 +205,10 @@ def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple
                                       args.batch_size, args.seed)
             length = f"_len{args.episode_length}" if args.episode_length else ""
             eval_dir = base / f"eval_ep{args.episodes}_seed{args.eval_seed}{length}"
-            eval_cmd = eval_command(train_dir / "checkpoints" / "last" / "pretrained_model", task, level,
-                                    args.episodes, args.eval_batch_size, eval_dir, args.eval_seed, args.episode_length)
-            runs.append(Run(method, task, level, train_dir, eval_dir, train_cmd, eval_cmd))
+            checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+            eval_cmd = eval_command(checkpoint, task, level, args.episodes, args.eval_batch_size, eval_dir,
+                                    args.eval_seed, args.episode_length)
+            runs.append(Run(method, task, level, train_dir, checkpoint, eval_dir, train_cmd, eval_cmd))
     return runs
 
 
