@@ -287,9 +287,10 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
 
 
 def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
-                   started: str, latency_ms: dict[str, float] | None, plots: list[Path]) -> str:
-    text = header(f"Success table `{args.table}`{': ' + args.label if args.label else ''}", machine_info(),
-                  command_line(), started)
+                   started: tuple[str, dict], latency_ms: dict[str, float] | None, plots: list[Path]) -> str:
+    """`started`: the date and the machine / code info (sim_bench_utils.machine_info) read when the runs began."""
+    date, info = started
+    text = header(f"Success table `{args.table}`{': ' + args.label if args.label else ''}", info, command_line(), date)
     text += (f"- budget: {args.steps} lerobot-train steps at batch {args.batch_size}, training seed {args.seed} "
              f"(HDFlow: {args.world_model_fraction:g} of the steps for stage 1); {args.episodes} lerobot-eval "
              f"episodes per cell, seed {args.eval_seed} (the same env seeds for every method), "
@@ -305,7 +306,9 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
                  "parallel).\n\n")
     text += format_tables(rows, methods, cells, latency_ms)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
-    text += "Commands:\n\n" + "".join(f"- `{r['train_command']}`\n- `{r['eval_command']}`\n" for r in rows) + "\n"
+    text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
+             + "".join(f"- {r['label']}, {r['task']} {r['level']}: {r['train_s']:.0f} s + {r['eval_s']:.0f} s\n"
+                       f"  - `{r['train_command']}`\n  - `{r['eval_command']}`\n" for r in rows) + "\n")
     return text
 
 
@@ -363,7 +366,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cells = parse_cells(args.cells) if args.cells else parse_cells(",".join(TABLES[args.table][1]))
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    started = now()
+    started = now(), machine_info()  # the code and the load the runs start with
     for task, level in cells:
         root = data_root(args, task, level)
         if not dataset_is_complete(root):
