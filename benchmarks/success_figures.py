@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from closed_loop_probe import load_policy, observation_batch, state_statistics  # noqa: E402
 from sim_bench_utils import TCP  # noqa: E402
-from success_table import wilson_interval  # noqa: E402
+from success_table import success_percent  # noqa: E402
 
 from sim_envs.env import FrankaAssemblyEnv  # noqa: E402
 
@@ -29,9 +29,9 @@ PART = slice(0, 3)  # observation.environment_state[:3]: the first part's positi
 
 
 def _rate_and_errors(row: dict) -> tuple[float, list[float]]:
-    low, high = wilson_interval(row["successes"], row["episodes"])
-    rate = 100 * row["successes"] / row["episodes"]
-    return rate, [rate - 100 * low, 100 * high - rate]
+    """Success % and its interval's distances below and above it (matplotlib's yerr)."""
+    rate, low, high = success_percent(row)
+    return rate, [rate - low, high - rate]
 
 
 def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: Path) -> Path:

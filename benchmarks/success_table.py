@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sim_bench_utils import RESULTS_DIR, command_line, header, machine_info, now  # noqa: E402
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now  # noqa: E402
 
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig  # noqa: E402
 from lerobot_hdflow.demo import (  # noqa: E402
@@ -258,10 +258,15 @@ def cell_name(task: str, level: str) -> str:
     return f"{task} {level}"
 
 
-def success_text(row: dict) -> str:
+def success_percent(row: dict) -> tuple[float, float, float]:
+    """A row's success rate and its 95% Wilson interval, in %."""
     low, high = wilson_interval(row["successes"], row["episodes"])
-    rate = 100 * row["successes"] / row["episodes"]
-    return f"{rate:.0f} [{100 * low:.0f}, {100 * high:.0f}] ({row['successes']}/{row['episodes']})"
+    return 100 * row["successes"] / row["episodes"], 100 * low, 100 * high
+
+
+def success_text(row: dict) -> str:
+    rate, low, high = success_percent(row)
+    return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']})"
 
 
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
@@ -382,7 +387,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     import success_figures as figures  # noqa: PLC0415  (matplotlib and the env only once there is something to draw)
 
     out = args.results_dir
-    (out / args.table).mkdir(parents=True, exist_ok=True)
     for row in rows:
         raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
@@ -399,9 +403,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
                                               args.trace_steps, out / "main_planned_subgoals.png"))
     section = format_section(args, rows, methods, cells, started, latency_ms, plots)
-    print(section)
-    with (out / f"{args.table}.md").open("a") as f:
-        f.write(section)
+    append_result(out / f"{args.table}.md", section)
     replace_readme_block(out.parent / "README.md", args.table, section, out.name)
     return rows
 
