@@ -39,8 +39,9 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
     fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(cells) * len(methods) / 2), 4))
     width = 0.8 / len(methods)
     for i, m in enumerate(methods):
-        stats = [_rate_and_errors(by_key[(m.name, *c)]) for c in cells]
-        x = np.arange(len(cells)) + (i - (len(methods) - 1) / 2) * width
+        ran = [j for j, c in enumerate(cells) if (m.name, *c) in by_key]  # --finished-only: gaps for the rest
+        stats = [_rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
+        x = np.array(ran) + (i - (len(methods) - 1) / 2) * width
         errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
         ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label)
     ax.set_xticks(np.arange(len(cells)), [f"{t}\n{level}" for t, level in cells])

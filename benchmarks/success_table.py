@@ -35,7 +35,9 @@ below, scaled for a 2-core CPU like HDFlow's, and Diffusion Policy samples with 
     python benchmarks/success_table.py main --methods hdflow,act --steps 2000 --episodes 10
 
 A cell whose checkpoint or evaluation exists under ``--out`` with the same command is reused, so an interrupted
-table resumes; one made by another command is an error (pass another --out), never overwritten.
+table resumes; one made by another command is an error (pass another --out), never overwritten. ``--finished-only``
+writes the table of what has finished so far (the rest "not run") without recording, training or evaluating: for
+a grid that takes days, or one still running.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ from lerobot_hdflow.demo import (  # noqa: E402
 )
 
 Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile
+NOT_RUN = "not run"
 
 
 def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
@@ -188,6 +191,14 @@ class Run:
     train_cmd: list[str]
     eval_cmd: list[str]
 
+    @property
+    def info_path(self) -> Path:
+        return self.eval_dir / "eval_info.json"
+
+    def finished(self) -> bool:
+        return (is_finished(self.train_cmd, self.checkpoint, self.train_dir)
+                and is_finished(self.eval_cmd, self.info_path, self.eval_dir))
+
 
 def data_root(args: argparse.Namespace, task: str, level: str) -> Path:
     return args.data_dir / f"{task}_{level}_s{args.successes}_f{args.failures}_p{args.perturbation:g}"
@@ -212,14 +223,25 @@ def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple
     return runs
 
 
+def command_stamp(folder: Path) -> Path:
+    return folder.parent / f"{folder.name}.command"
+
+
+def is_finished(cmd: list[str], done: Path, folder: Path) -> bool:
+    """Whether `cmd` has made `done` in `folder`; an error if another command made it."""
+    if not done.exists():
+        return False
+    stamp, text = command_stamp(folder), shlex.join(cmd)
+    if stamp.is_file() and stamp.read_text() == text:
+        return True
+    raise SystemExit(f"{folder} was made by another command than\n  {text}\npass a fresh --out to run this one.")
+
+
 def run_logged(cmd: list[str], done: Path, folder: Path, log: Path, env: dict) -> float:
     """Run `cmd` unless `done` exists from the same command (then 0 s); its output goes to `log`."""
-    stamp = folder.parent / f"{folder.name}.command"
-    text = shlex.join(cmd)
-    if done.exists():
-        if stamp.is_file() and stamp.read_text() == text:
-            return 0.0
-        raise SystemExit(f"{folder} was made by another command than\n  {text}\npass a fresh --out to run this one.")
+    if is_finished(cmd, done, folder):
+        return 0.0
+    stamp, text = command_stamp(folder), shlex.join(cmd)
     if folder.exists():
         raise SystemExit(f"{folder} exists but is incomplete (an interrupted run?); delete it to run it again.")
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -241,9 +263,9 @@ def execute(run: Run, env: dict) -> dict:
     print(f"[{now()}] {run.task}/{run.level} {run.method.name}: training", flush=True)
     train_s = run_logged(run.train_cmd, run.checkpoint, run.train_dir, run.train_dir.parent / "train.log", env)
     print(f"[{now()}] {run.task}/{run.level} {run.method.name}: evaluating", flush=True)
-    info_path = run.eval_dir / "eval_info.json"
-    eval_s = run_logged(run.eval_cmd, info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log", env)
-    info = json.loads(info_path.read_text())
+    eval_s = run_logged(run.eval_cmd, run.info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log",
+                        env)
+    info = json.loads(run.info_path.read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
     phases = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
     print(f"[{now()}] {run.task}/{run.level} {run.method.name}: {sum(successes)} of {len(successes)} solved", flush=True)
@@ -251,7 +273,7 @@ def execute(run: Run, env: dict) -> dict:
             "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
             "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": info["overall"]["eval_s"] / len(successes),
             "train_command": shown(run.train_cmd), "eval_command": shown(run.eval_cmd),
-            "eval_info": str(info_path), "checkpoint": str(run.checkpoint)}
+            "eval_info": str(run.info_path), "checkpoint": str(run.checkpoint)}
 
 
 def cell_name(task: str, level: str) -> str:
@@ -271,23 +293,29 @@ def success_text(row: dict) -> str:
 
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
                   latency_ms: dict[str, float] | None = None) -> str:
-    """The success table (methods x cells), then phases completed per episode; planner table: + ms per step."""
+    """The success table (methods x cells), then phases completed per episode; planner table: + ms per step.
+    A method/cell without a row (--finished-only) reads "not run"."""
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     names = [cell_name(*c) for c in cells]
     extra = ["ms per planning step", "eval s per episode"] if latency_ms is not None else []
+
+    def cell(m: Method, c: tuple[str, str], show) -> str:
+        row = by_key.get((m.name, *c))
+        return NOT_RUN if row is None else show(row)
+
     text = "| method | " + " | ".join(names + extra) + " |\n" + "| --- " * (1 + len(names) + len(extra)) + "|\n"
     for m in methods:
-        cols = [success_text(by_key[(m.name, *c)]) for c in cells]
+        cols = [cell(m, c, success_text) for c in cells]
         if latency_ms is not None:
-            per_episode = statistics.fmean(by_key[(m.name, *c)]["eval_s_per_episode"] for c in cells)
-            ms = latency_ms.get(m.name)  # HDFlow checkpoints only
-            cols += ["n/a" if ms is None else f"{ms:.0f}", f"{per_episode:.0f}"]
+            own = [by_key[(m.name, *c)]["eval_s_per_episode"] for c in cells if (m.name, *c) in by_key]
+            ms = latency_ms.get(m.name)  # finished HDFlow checkpoints only
+            cols += ["n/a" if ms is None else f"{ms:.0f}", f"{statistics.fmean(own):.0f}" if own else NOT_RUN]
         text += f"| {m.label} | " + " | ".join(cols) + " |\n"
     text += "\nSuccess %, its 95% Wilson interval and the episodes solved.\n\nPhases completed per episode (the env " \
             "rewards each completed assembly phase with 1):\n\n"
     text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
     for m in methods:
-        text += f"| {m.label} | " + " | ".join(f"{by_key[(m.name, *c)]['phases']:.2f}" for c in cells) + " |\n"
+        text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: f"{r['phases']:.2f}") for c in cells) + " |\n"
     return text + "\n"
 
 
@@ -358,6 +386,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("outputs/bench_success"))
     p.add_argument("--results-dir", type=Path, default=RESULTS_DIR / "success_table")
     p.add_argument("--label", default="")
+    p.add_argument("--finished-only", action="store_true",
+                   help="only tabulate the runs that have finished (the rest: 'not run'); records, trains and "
+                        "evaluates nothing")
     args = p.parse_args(argv)
     if min(args.steps, args.episodes, args.batch_size, args.parallel) < 1:
         raise SystemExit("--steps, --episodes, --batch-size and --parallel must be >= 1")
@@ -372,7 +403,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     started = now(), machine_info()  # the code and the load the runs start with
-    for task, level in cells:
+    for task, level in [] if args.finished_only else cells:
         root = data_root(args, task, level)
         if not dataset_is_complete(root):
             print(f"[{now()}] recording {root}", flush=True)
@@ -381,6 +412,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             if subprocess.run(cmd, env=env).returncode != 0:
                 raise SystemExit(f"recording failed: {shlex.join(cmd)}")
     runs = plan_runs(args, methods, cells)
+    if args.finished_only:
+        runs = [run for run in runs if run.finished()]
+        if not runs:
+            raise SystemExit(f"--finished-only: no finished runs of these methods and cells under {args.out}")
     with ThreadPoolExecutor(args.parallel) as pool:
         rows = list(pool.map(lambda run: execute(run, env), runs))
 
@@ -394,11 +429,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     latency_ms = None
     plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_success.png")]
     if args.table == "planner":
-        latency_ms = {m.name: figures.planning_ms(next(Path(r["checkpoint"]) for r in rows if r["method"] == m.name),
-                                                cells[0][0], cells[0][1], args.eval_seed, args.latency_repeats)
-                      for m in methods if m.hdflow}
+        first = {}  # each method's first finished cell: its checkpoint, timed on that cell's env
+        for row in rows:
+            first.setdefault(row["method"], row)
+        latency_ms = {m.name: figures.planning_ms(Path(r["checkpoint"]), r["task"], r["level"], args.eval_seed,
+                                                args.latency_repeats)
+                      for m in methods if m.hdflow and (r := first.get(m.name))}
         plots.append(figures.latency_vs_success(rows, methods, latency_ms, out / "planner_latency_vs_success.png"))
-    if args.table == "main" and "hdflow" in {m.name for m in methods}:
+    if args.table == "main" and "hdflow" in {r["method"] for r in rows}:
         first = next(r for r in rows if r["method"] == "hdflow")
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
                                               args.trace_steps, out / "main_planned_subgoals.png"))

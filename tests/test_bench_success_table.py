@@ -74,6 +74,9 @@ def test_table_has_intervals_episodes_and_phases_per_cell():
     planner = success_table.format_tables(rows, methods, cells, latency_ms={"hdflow": 88.4})
     assert "| HDFlow (ours) | 45 [26, 66] (9/20) | 0 [0, 16] (0/20) | 88 | 10 |" in planner
     assert "| BC (MLP, `bc_mlp`) | 0 [0, 16] (0/20) | 100 [84, 100] (20/20) | n/a | 10 |" in planner
+    unfinished = success_table.format_tables(rows[:3], methods, cells, latency_ms={"hdflow": 88.4})
+    assert "| BC (MLP, `bc_mlp`) | 0 [0, 16] (0/20) | not run | n/a | 10 |" in unfinished
+    assert "| BC (MLP, `bc_mlp`) | 0.25 | not run |" in unfinished
 
 
 def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
@@ -126,6 +129,13 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
         assert re.search(rf"\| {re.escape(METHOD_LABELS[row['method']])} \| \d+ \[\d+, \d+\] \({row['successes']}/2\) \|", table)
     for png in ("main_success.png", "main_planned_subgoals.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # The table so far of a larger grid: ACT has not run, and --finished-only does not run it.
+    so_far = success_table.main(["main", "--methods", "hdflow,act,bc_mlp", "--finished-only", "--trace-steps", "12",
+                                 *common])
+    assert [(r["method"], r["train_s"], r["eval_s"]) for r in so_far] == [("hdflow", 0, 0), ("bc_mlp", 0, 0)]
+    assert f"| {METHOD_LABELS['act']} | not run |" in (results / "main.md").read_text()
+    assert not (tmp_path / "out" / "runs" / "one_leg_low" / "act_steps4_bs4_seed0").exists()
 
     planner = success_table.main(["planner", "--methods", "hdflow,fd", "--latency-repeats", "2", *common])
     assert planner[0]["train_s"] == 0.0 and planner[0]["eval_s"] == 0.0  # the main table's HDFlow run, reused
