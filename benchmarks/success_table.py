@@ -320,8 +320,10 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
 
 
 def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
-                   started: tuple[str, dict], latency_ms: dict[str, float] | None, plots: list[Path]) -> str:
-    """`started`: the date and the machine / code info (sim_bench_utils.machine_info) read when the runs began."""
+                   started: tuple[str, dict], latency_ms: dict[str, float] | None, plots: list[Path],
+                   timing_load: float | None = None) -> str:
+    """`started`: the date and the machine / code info (sim_bench_utils.machine_info) read when the runs began;
+    `timing_load`: the 1-minute load average when the planning steps were timed."""
     date, info = started
     text = header(f"Success table `{args.table}`{': ' + args.label if args.label else ''}", info, command_line(), date)
     text += (f"- budget: {args.steps} lerobot-train steps at batch {args.batch_size}, training seed {args.seed} "
@@ -334,8 +336,9 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
              f"{sum(r['train_s'] + r['eval_s'] for r in rows):.0f} s summed over the runs (reused runs count 0)\n\n")
     if latency_ms is not None:
         text += (f"ms per planning step: median of {args.latency_repeats} re-plans (high level + segment; fd: its flat "
-                 "trajectory) from the first observation of the first evaluation seed, one thread, nothing else "
-                 "running; eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
+                 f"trajectory) from the first observation of the first evaluation seed, one thread; the 1-minute "
+                 f"load average just before was {timing_load:.1f} on {os.cpu_count()} cores (it lags: runs that just "
+                 "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
                  "parallel).\n\n")
     text += format_tables(rows, methods, cells, latency_ms)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
@@ -426,9 +429,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(row["eval_info"], raw)
-    latency_ms = None
+    latency_ms = timing_load = None
     plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_success.png")]
     if args.table == "planner":
+        timing_load = os.getloadavg()[0]
         first = {}  # each method's first finished cell: its checkpoint, timed on that cell's env
         for row in rows:
             first.setdefault(row["method"], row)
@@ -440,7 +444,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         first = next(r for r in rows if r["method"] == "hdflow")
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
                                               args.trace_steps, out / "main_planned_subgoals.png"))
-    section = format_section(args, rows, methods, cells, started, latency_ms, plots)
+    section = format_section(args, rows, methods, cells, started, latency_ms, plots, timing_load)
     append_result(out / f"{args.table}.md", section)
     replace_readme_block(out.parent / "README.md", args.table, section, out.name)
     return rows

@@ -143,6 +143,7 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
     section = (results / "planner.md").read_text()
     line = next(x for x in section.splitlines() if x.startswith("| FD: flat diffusion | "))
     assert float(line.split("|")[3]) > 0  # ms per planning step
+    assert re.search(r"load average just before was \d+\.\d on \d+ cores", section)
     assert (results / "planner_latency_vs_success.png").is_file()
     readme = (results.parent / "README.md").read_text()
     assert "<!-- success_table:main -->" in readme and "<!-- success_table:planner -->" in readme
