@@ -43,8 +43,10 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
         stats = [_rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
         x = np.array(ran) + (i - (len(methods) - 1) / 2) * width
         errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
-        ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label)
+        if ran:  # a method's colour is its place in the table, whichever methods have run
+            ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label, color=f"C{i % 10}")
     ax.set_xticks(np.arange(len(cells)), [f"{t}\n{level}" for t, level in cells])
+    ax.set_xlim(-0.5, len(cells) - 0.5)
     ax.set_ylabel("success % (95% interval)")
     ax.set_ylim(0, 100)
     n = rows[0]["episodes"]
