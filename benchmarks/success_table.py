@@ -338,8 +338,8 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
         text += (f"ms per planning step: median of {args.latency_repeats} re-plans (high level + segment; fd: its flat "
                  f"trajectory) from the first observation of the first evaluation seed, one thread; the 1-minute "
                  f"load average just before was {timing_load:.1f} on {os.cpu_count()} cores (it lags: runs that just "
-                 "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
-                 "parallel).\n\n")
+                 "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's "
+                 "wall time per episode (with the other runs in parallel).\n\n")
     text += format_tables(rows, methods, cells, latency_ms)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
     text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
