@@ -331,7 +331,8 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
              f"episodes per cell, seed {args.eval_seed} (the same env seeds for every method), "
              f"episode limit {args.episode_length or 'the task default'}\n"
              f"- data: {args.successes} successful + {args.failures} failed `state` demonstrations per cell, "
-             f"perturbation {args.perturbation:g} (the demo's recorder), under `{args.data_dir}`\n"
+             f"perturbation {args.perturbation:g} (the demo's recorder, seed {args.record_seed}), "
+             f"under `{args.data_dir}`\n"
              f"- {args.parallel} run(s) at a time; training and evaluation took "
              f"{sum(r['train_s'] + r['eval_s'] for r in rows):.0f} s summed over the runs (reused runs count 0)\n\n")
     if latency_ms is not None:
@@ -372,7 +373,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=5000, help="lerobot-train steps of every method")
     p.add_argument("--world-model-fraction", type=float, default=0.6, help="HDFlow: share of --steps for stage 1")
     p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0, help="training (and recording) seed")
+    p.add_argument("--seed", type=int, default=0, help="lerobot-train seed of every method")
+    p.add_argument("--record-seed", type=int, default=0,
+                   help="the recorder's seed (a recording made with another is an error, never reused)")
     p.add_argument("--episodes", type=int, default=50, help="lerobot-eval episodes per cell")
     p.add_argument("--eval-seed", type=int, default=30_000)
     p.add_argument("--eval-batch-size", type=int, default=1)
@@ -408,10 +411,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     started = now(), machine_info()  # the code and the load the runs start with
     for task, level in [] if args.finished_only else cells:
         root = data_root(args, task, level)
-        if not dataset_is_complete(root):
+        if not dataset_is_complete(root, task, level, args.record_seed, args.max_episode_steps):
             print(f"[{now()}] recording {root}", flush=True)
             cmd = record_command(task, level, args.successes, args.failures, args.perturbation, root,
-                                 f"local/{task}_{level}_bench", args.seed, args.parallel, args.max_episode_steps)
+                                 f"local/{task}_{level}_bench", args.record_seed, args.parallel, args.max_episode_steps)
             if subprocess.run(cmd, env=env).returncode != 0:
                 raise SystemExit(f"recording failed: {shlex.join(cmd)}")
     runs = plan_runs(args, methods, cells)

@@ -17,10 +17,11 @@ import shlex
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from datetime import datetime
 from pathlib import Path
 
-from sim_envs.record import RECORDING_INFO, observation_version_mismatch
+from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mismatch, recording_mismatch
 
 # Small networks for a CPU run, and what a budget of a few thousand steps needs (each measured in benchmarks/results/):
 # - a larger step size than the paper's 1e-4 (tuned for 50k+ steps);
@@ -116,16 +117,20 @@ def eval_command(checkpoint: Path, task: str, randomness: str, episodes: int, ba
             *limit, *policy_overrides]
 
 
-def dataset_is_complete(root: Path) -> bool:
+def dataset_is_complete(root: Path, task: str, randomness: str, seed: int, max_episode_steps: int | None) -> bool:
     """A LeRobotDataset the recorder finished (its metadata is written last, atomically), recorded with the
-    observations the env reports now; a finished one from an older convention is an error, never overwritten."""
+    observations the env reports now. Its folder's name says the task, level, quotas and perturbation; a finished
+    one recorded with another seed or episode limit, or an older convention, is an error, never overwritten."""
     if not ((root / "meta" / "info.json").is_file() and (root / "meta" / "episodes").is_dir()):
         return False
     info = root / RECORDING_INFO
-    mismatch = observation_version_mismatch(json.loads(info.read_text()) if info.is_file() else {})
+    summary = json.loads(info.read_text()) if info.is_file() else {}
+    settings = asdict(EnvSettings(task, randomness, "state", max_episode_steps=max_episode_steps))
+    mismatch = observation_version_mismatch(summary) or recording_mismatch(
+        summary, {"seed": seed, "settings": settings})
     if mismatch:
-        raise SystemExit(f"The demo's dataset {root} cannot be reused: {mismatch}. Move it away or delete it "
-                         "(the demo then records a new one), or pass another --out.")
+        raise SystemExit(f"The dataset {root} cannot be reused: {mismatch}. Move it away or delete it "
+                         "(it is then recorded again), or pass another --out.")
     return True
 
 
@@ -160,7 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
     data_root = args.out / "data" / f"{args.task}_{args.randomness}_s{args.successes}_f{args.failures}_p{args.perturbation:g}"
     run_dir = args.out / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
 
-    if dataset_is_complete(data_root):
+    if dataset_is_complete(data_root, args.task, args.randomness, args.seed, args.max_episode_steps):
         print(f"Reusing the dataset recorded earlier at {data_root}")
     else:
         run_phase("record", record_command(args.task, args.randomness, args.successes, args.failures, args.perturbation,

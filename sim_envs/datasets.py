@@ -37,7 +37,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from sim_envs.provenance import machine_info
-from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mismatch, record
+from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mismatch, record, recording_mismatch
 from sim_envs.tasks import TASKS
 
 TASK_LEVELS = {
@@ -113,12 +113,12 @@ def existing_recording(plan: Plan, cell: Cell) -> dict | None:
     mismatch = observation_version_mismatch(summary)
     if mismatch:
         raise FileExistsError(f"{path} cannot be reused: {mismatch}. Move it away or delete it, or pick another --root.")
-    wanted = {"settings": asdict(plan.settings(cell)), "seed": plan.seed, "repo_id": plan.repo_id(cell),
-              "successes": plan.successes, "failures": plan.failures}
-    different = {k: (summary.get(k), v) for k, v in wanted.items() if summary.get(k) != v}
+    different = recording_mismatch(summary, {"settings": asdict(plan.settings(cell)), "seed": plan.seed,
+                                             "repo_id": plan.repo_id(cell), "successes": plan.successes,
+                                             "failures": plan.failures})
     if different or len(summary["episodes"]) != plan.successes + plan.failures:
-        raise FileExistsError(f"{path} holds a recording with other settings ({different or 'episode count'}; "
-                              "recorded, asked): move it away or delete it, or pick another --root.")
+        raise FileExistsError(f"{path} holds a recording with other settings ({different or 'episode count'}): "
+                              "move it away or delete it, or pick another --root.")
     return summary
 
 

@@ -61,6 +61,14 @@ def observation_version_mismatch(summary: dict) -> str | None:
             f"{OBSERVATION_VERSION} (sim_envs.env.OBSERVATION_VERSION says what changed)")
 
 
+def recording_mismatch(summary: dict, wanted: dict) -> str | None:
+    """Which of the `wanted` RECORDING_INFO fields (e.g. seed, settings) a recording's summary differs in, as
+    "name: recorded X, asked Y"; None if it has them all."""
+    different = [f"{name}: recorded {summary.get(name)!r}, asked {value!r}"
+                 for name, value in wanted.items() if summary.get(name) != value]
+    return "; ".join(different) or None
+
+
 @dataclass(frozen=True)
 class EnvSettings:
     task: str

@@ -87,6 +87,16 @@ def test_a_cell_recorded_under_another_observation_convention_is_an_error(mini_r
     assert _files(old) == before
 
 
+def test_a_cell_recorded_with_another_seed_is_an_error_that_names_it(mini_run, capsys):
+    base, args, _ = mini_run
+    before = _files(base)
+    with pytest.raises(SystemExit):
+        main([*args, "--seed", "7"])
+    err = capsys.readouterr().err
+    assert "other settings (seed: recorded 0, asked 7)" in err and "delete it" in err
+    assert _files(base) == before
+
+
 def test_cells_follow_the_paper():
     cells = [c.key for c in select_cells(["one_leg", "cabinet"], ["low", "med", "high"], cabinet_high=False)]
     assert cells == ["one_leg/low", "one_leg/med", "one_leg/high", "cabinet/low", "cabinet/med"]
