@@ -7,10 +7,13 @@ segment is conditioned to end at). Next to them the observed hand (TCP) and firs
 position step, and the hand's yaw and gripper width, observed and aimed (what screwing turns and regrasps with).
 Where closed_loop_probe.py says that an episode fails, this says how: the hand approaching too slowly, a belief
 that decodes to a demonstration-like state the robot is not in, a segment that does not end at its subgoal.
+With --segment-at, the whole segment planned at those steps too, latent by latent (the hand's decoded position):
+whether a plan that the hand does not follow asks for the motion at all.
 Appends one section to benchmarks/results/closed_loop_trace.md.
 
 Usage: python benchmarks/closed_loop_trace.py --checkpoint <run>/checkpoints/last/pretrained_model
            [--seed 10000] [--steps 80] [--every 4] [--task one_leg] [--randomness low] [--label text]
+           [--segment-at STEP,STEP...]
            [--inference NAME=VALUE ...]   (as in closed_loop_probe.py)
 """
 
@@ -34,7 +37,7 @@ def cm(v: np.ndarray, axes: tuple[int, ...]) -> str:
 
 
 @torch.no_grad()
-def trace(policy, pre, post, env, seed: int, steps: int, every: int) -> list[dict]:
+def trace(policy, pre, post, env, seed: int, steps: int, every: int, segment_at: set[int]) -> list[dict]:
     state_stats, env_stats = state_statistics(pre), state_statistics(pre, "observation.environment_state")
 
     def decode(latent: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,6 +62,9 @@ def trace(policy, pre, post, env, seed: int, steps: int, every: int) -> list[dic
             if policy.high_level is not None:
                 row["subgoal"] = decode(policy._subgoal)
             rows.append(row)
+        if step in segment_at:
+            rows.append({"step": step, "hand": obs["agent_pos"][TCP].copy(),
+                         "segment": [decode(latent[None])[0] for latent in policy._segment[0]]})
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             break
@@ -74,12 +80,15 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--every", type=int, default=4, help="report every N steps (and the first)")
     p.add_argument("--label", default="")
+    p.add_argument("--segment-at", default="", help="comma-separated steps whose planned segment is listed whole")
     add_inference_overrides(p)
     args = p.parse_args()
     torch.set_num_threads(1)
     policy, pre, post = load_policy(args.checkpoint, args.inference)
     env = FrankaAssemblyEnv(task=args.task, randomness=args.randomness, obs_type="state")
-    rows = trace(policy, pre, post, env, args.seed, args.steps, args.every)
+    segment_at = {int(step) for step in args.segment_at.split(",") if step}
+    rows = trace(policy, pre, post, env, args.seed, args.steps, args.every, segment_at)
+    segments, rows = [r for r in rows if "segment" in r], [r for r in rows if "segment" not in r]
     has_subgoal = "subgoal" in rows[0]
     lines = [header(f"Closed-loop trace: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, seed {args.seed}; inference "
@@ -102,6 +111,12 @@ def main() -> None:
         grip = f"{100 * r['state'][GRIPPER]:.1f} / {100 * aimed[GRIPPER]:.1f}"
         lines.append(f"| {r['step']} | " + " | ".join(hand + [action] + part + [f"{yaw[0]:.0f} / {yaw[1]:.0f}", grip])
                      + " |\n")
+    if segments:
+        lines.append("\nThe segment planned at a step (after that step's re-plan), its latents in order, decoded: "
+                     "the hand's (x, y, z) in cm; the first is the hand's next planned position.\n\n"
+                     "| step | hand observed | planned segment |\n| --- | --- | --- |\n")
+        lines += [f"| {r['step']} | {cm(r['hand'], (0, 1, 2))} | " + " ".join(cm(h, (0, 1, 2)) for h in r["segment"])
+                  + " |\n" for r in segments]
     append_result(MD_PATH, "".join(lines) + "\n")
 
 
