@@ -2,13 +2,15 @@
 
 Every table is one command. It records the `state` dataset of each task/level cell once (the demo's recorder and
 settings; a complete recording is reused, never overwritten), trains every method on it through `lerobot-train` with
-the same step budget, batch size and seed, evaluates every checkpoint through `lerobot-eval` on the same env seeds
+the same step budget, batch size and seeds, evaluates every checkpoint through `lerobot-eval` on the same env seeds
 and number of episodes, and writes to ``--results-dir`` (default benchmarks/results/success_table/):
 
 - ``<table>.md``: the table in the paper's layout (methods x task/level: success % with its 95% Wilson interval and
   the episodes solved), phases completed per episode, the budgets, every command, machine and date (appended:
   earlier sections stay); the same section replaces this table's block in benchmarks/results/README.md;
-- ``<table>/<task>_<level>/<method>.json``: each evaluation's raw eval_info.json;
+- ``<table>/<task>_<level>/<method>.json``: each evaluation's raw eval_info.json (``<method>_seed<n>.json`` with
+  several ``--seeds``: each method is then trained and evaluated once per seed, and a cell pools the seeds' episodes
+  and lists each seed's count, the spread the pooled interval does not show);
 - PNG plots: ``<table>_success.png`` (bars with intervals); ``planner_latency_vs_success.png`` (planner table);
   ``main_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
   planned_subgoals.py).
@@ -185,6 +187,7 @@ class Run:
     method: Method
     task: str
     level: str
+    seed: int  # lerobot-train's
     train_dir: Path
     checkpoint: Path
     eval_dir: Path
@@ -208,18 +211,18 @@ def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple
     runs, extra = [], method_flags(args.method_flag)
     for task, level in cells:
         root = data_root(args, task, level)
-        for method in methods:
-            base = args.out / "runs" / f"{task}_{level}" / f"{method.name}_steps{args.steps}_bs{args.batch_size}_seed{args.seed}"
+        for method, seed in [(m, s) for m in methods for s in args.seeds]:
+            base = args.out / "runs" / f"{task}_{level}" / f"{method.name}_steps{args.steps}_bs{args.batch_size}_seed{seed}"
             train_dir = base / "train"
             flags = method.policy_flags(args.steps, args.world_model_fraction, extra.get(method.name, []))
             train_cmd = train_command(flags, f"local/{task}_{level}_bench", root, train_dir, args.steps,
-                                      args.batch_size, args.seed)
+                                      args.batch_size, seed)
             length = f"_len{args.episode_length}" if args.episode_length else ""
             eval_dir = base / f"eval_ep{args.episodes}_seed{args.eval_seed}{length}"
             checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
             eval_cmd = eval_command(checkpoint, task, level, args.episodes, args.eval_batch_size, eval_dir,
                                     args.eval_seed, args.episode_length)
-            runs.append(Run(method, task, level, train_dir, checkpoint, eval_dir, train_cmd, eval_cmd))
+            runs.append(Run(method, task, level, seed, train_dir, checkpoint, eval_dir, train_cmd, eval_cmd))
     return runs
 
 
@@ -260,20 +263,40 @@ def shown(cmd: list[str]) -> str:
 
 
 def execute(run: Run, env: dict) -> dict:
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: training", flush=True)
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: training", flush=True)
     train_s = run_logged(run.train_cmd, run.checkpoint, run.train_dir, run.train_dir.parent / "train.log", env)
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: evaluating", flush=True)
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: evaluating", flush=True)
     eval_s = run_logged(run.eval_cmd, run.info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log",
                         env)
     info = json.loads(run.info_path.read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
     phases = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name}: {sum(successes)} of {len(successes)} solved", flush=True)
+    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: {sum(successes)} of {len(successes)} solved", flush=True)
     return {"method": run.method.name, "label": run.method.label, "task": run.task, "level": run.level,
-            "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
+            "seed": run.seed, "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
             "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": info["overall"]["eval_s"] / len(successes),
             "train_command": shown(run.train_cmd), "eval_command": shown(run.eval_cmd),
             "eval_info": str(run.info_path), "checkpoint": str(run.checkpoint)}
+
+
+def pool_seeds(rows: list[dict]) -> list[dict]:
+    """One row per method and cell: the episodes of its training seeds pooled, each seed's count in "per_seed"
+    (the spread between seeds, which the pooled interval does not show); checkpoint and commands of its first seed."""
+    pooled: dict[tuple, dict] = {}
+    for row in rows:
+        key = (row["method"], row["task"], row["level"])
+        if key not in pooled:
+            pooled[key] = {**row, "per_seed": [], "phases": 0.0, "successes": 0, "episodes": 0, "eval_s_per_episode": 0.0}
+        cell = pooled[key]
+        cell["per_seed"].append((row["seed"], row["successes"], row["episodes"]))
+        for name in ("phases", "eval_s_per_episode"):  # means over all the cell's episodes
+            cell[name] += row[name] * row["episodes"]
+        cell["successes"] += row["successes"]
+        cell["episodes"] += row["episodes"]
+    for cell in pooled.values():
+        for name in ("phases", "eval_s_per_episode"):
+            cell[name] /= cell["episodes"]
+    return list(pooled.values())
 
 
 def cell_name(task: str, level: str) -> str:
@@ -288,7 +311,9 @@ def success_percent(row: dict) -> tuple[float, float, float]:
 
 def success_text(row: dict) -> str:
     rate, low, high = success_percent(row)
-    return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']})"
+    seeds = row.get("per_seed", [])
+    spread = "; by seed " + ", ".join(f"{s}/{n}" for _, s, n in seeds) if len(seeds) > 1 else ""
+    return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']}{spread})"
 
 
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
@@ -311,8 +336,9 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
             ms = latency_ms.get(m.name)  # finished HDFlow checkpoints only
             cols += ["n/a" if ms is None else f"{ms:.0f}", f"{statistics.fmean(own):.0f}" if own else NOT_RUN]
         text += f"| {m.label} | " + " | ".join(cols) + " |\n"
-    text += "\nSuccess %, its 95% Wilson interval and the episodes solved.\n\nPhases completed per episode (the env " \
-            "rewards each completed assembly phase with 1):\n\n"
+    text += "\nSuccess %, its 95% Wilson interval and the episodes solved (with several training seeds: their " \
+            "episodes pooled, then each seed's count).\n\nPhases completed per episode (the env rewards each " \
+            "completed assembly phase with 1):\n\n"
     text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
     for m in methods:
         text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: f"{r['phases']:.2f}") for c in cells) + " |\n"
@@ -326,9 +352,10 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
     `timing_load`: the 1-minute load average when the planning steps were timed."""
     date, info = started
     text = header(f"Success table `{args.table}`{': ' + args.label if args.label else ''}", info, command_line(), date)
-    text += (f"- budget: {args.steps} lerobot-train steps at batch {args.batch_size}, training seed {args.seed} "
+    text += (f"- budget: {args.steps} lerobot-train steps at batch {args.batch_size}, training seed{'s' * (len(args.seeds) > 1)} "
+             f"{', '.join(map(str, args.seeds))} "
              f"(HDFlow: {args.world_model_fraction:g} of the steps for stage 1); {args.episodes} lerobot-eval "
-             f"episodes per cell, seed {args.eval_seed} (the same env seeds for every method), "
+             f"episodes per cell and training seed, seed {args.eval_seed} (the same env seeds for every run), "
              f"episode limit {args.episode_length or 'the task default'}\n"
              f"- data: {args.successes} successful + {args.failures} failed `state` demonstrations per cell, "
              f"perturbation {args.perturbation:g} (the demo's recorder, seed {args.record_seed}), "
@@ -337,14 +364,16 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
              f"{sum(r['train_s'] + r['eval_s'] for r in rows):.0f} s summed over the runs (reused runs count 0)\n\n")
     if latency_ms is not None:
         text += (f"ms per planning step: median of {args.latency_repeats} re-plans (high level + segment; fd: its flat "
-                 f"trajectory) from the first observation of the first evaluation seed, one thread; the 1-minute "
+                 f"trajectory) from the first observation of the first evaluation seed, one thread, each method's first "
+                 f"cell and training seed; the 1-minute "
                  f"load average just before was {timing_load:.1f} on {os.cpu_count()} cores (it lags: runs that just "
                  "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's "
                  "wall time per episode (with the other runs in parallel).\n\n")
-    text += format_tables(rows, methods, cells, latency_ms)
+    text += format_tables(pool_seeds(rows), methods, cells, latency_ms)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
     text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
-             + "".join(f"- {r['label']}, {r['task']} {r['level']}: {r['train_s']:.0f} s + {r['eval_s']:.0f} s\n"
+             + "".join(f"- {r['label']}, {r['task']} {r['level']}, seed {r['seed']}: {r['train_s']:.0f} s + "
+                       f"{r['eval_s']:.0f} s\n"
                        f"  - `{r['train_command']}`\n  - `{r['eval_command']}`\n" for r in rows) + "\n")
     return text
 
@@ -373,7 +402,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=5000, help="lerobot-train steps of every method")
     p.add_argument("--world-model-fraction", type=float, default=0.6, help="HDFlow: share of --steps for stage 1")
     p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--seed", type=int, default=0, help="lerobot-train seed of every method")
+    p.add_argument("--seeds", default="0", help="comma-separated lerobot-train seeds: every method is trained "
+                   "and evaluated once per seed, and each cell pools their episodes")
     p.add_argument("--record-seed", type=int, default=0,
                    help="the recorder's seed (a recording made with another is an error, never reused)")
     p.add_argument("--episodes", type=int, default=50, help="lerobot-eval episodes per cell")
@@ -398,6 +428,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if min(args.steps, args.episodes, args.batch_size, args.parallel) < 1:
         raise SystemExit("--steps, --episodes, --batch-size and --parallel must be >= 1")
+    try:
+        args.seeds = [int(seed) for seed in args.seeds.split(",")]
+    except ValueError:
+        raise SystemExit(f"--seeds wants comma-separated integers, got {args.seeds!r}") from None
+    if len(set(args.seeds)) != len(args.seeds):
+        raise SystemExit(f"--seeds names a seed twice: {args.seeds}")
     return args
 
 
@@ -423,15 +459,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if not runs:
             raise SystemExit(f"--finished-only: no finished runs of these methods and cells under {args.out}")
     with ThreadPoolExecutor(args.parallel) as pool:
-        rows = list(pool.map(lambda run: execute(run, env), runs))
+        run_rows = list(pool.map(lambda run: execute(run, env), runs))
 
     import success_figures as figures  # noqa: PLC0415  (matplotlib and the env only once there is something to draw)
 
     out = args.results_dir
-    for row in rows:
-        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}.json"
+    for row in run_rows:
+        seed = f"_seed{row['seed']}" if len(args.seeds) > 1 else ""
+        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}{seed}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(row["eval_info"], raw)
+    rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run
     latency_ms = timing_load = None
     plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_success.png")]
     if args.table == "planner":
@@ -447,10 +485,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         first = next(r for r in rows if r["method"] == "hdflow")
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
                                               args.trace_steps, out / "main_planned_subgoals.png"))
-    section = format_section(args, rows, methods, cells, started, latency_ms, plots, timing_load)
+    section = format_section(args, run_rows, methods, cells, started, latency_ms, plots, timing_load)
     append_result(out / f"{args.table}.md", section)
     replace_readme_block(out.parent / "README.md", args.table, section, out.name)
-    return rows
+    return run_rows
 
 
 if __name__ == "__main__":

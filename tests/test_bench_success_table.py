@@ -79,6 +79,28 @@ def test_table_has_intervals_episodes_and_phases_per_cell():
     assert "| BC (MLP, `bc_mlp`) | 0.25 | not run |" in unfinished
 
 
+def test_training_seeds_are_separate_runs_pooled_per_cell_with_each_seed_shown():
+    args = success_table.parse_args(["ablation", "--seeds", "0,3", "--out", "o"])
+    methods = [success_table.METHODS["hdflow"], success_table.METHODS["hdflow-no-ebm"]]
+    runs = success_table.plan_runs(args, methods, [("one_leg", "low")])
+    assert [(r.method.name, r.seed) for r in runs] == [("hdflow", 0), ("hdflow", 3), ("hdflow-no-ebm", 0),
+                                                       ("hdflow-no-ebm", 3)]
+    assert runs[1].train_dir == Path("o/runs/one_leg_low/hdflow_steps5000_bs32_seed3/train")
+    assert "--seed=3" in runs[1].train_cmd and "--seed=30000" in runs[1].eval_cmd  # the same env seeds for both
+    rows = [{"method": "hdflow", "task": "one_leg", "level": "low", "seed": seed, "successes": s, "episodes": 20,
+             "phases": p, "eval_s_per_episode": e} for seed, s, p, e in [(0, 2, 3.0, 10.0), (3, 5, 4.0, 20.0)]]
+    (cell,) = success_table.pool_seeds(rows)
+    assert (cell["successes"], cell["episodes"], cell["phases"], cell["eval_s_per_episode"]) == (7, 40, 3.5, 15.0)
+    assert cell["per_seed"] == [(0, 2, 20), (3, 5, 20)]
+    text = success_table.format_tables([cell], methods[:1], [("one_leg", "low")])
+    assert "| HDFlow (ours) | 18 [9, 32] (7/40; by seed 2/20, 5/20) |" in text and "| HDFlow (ours) | 3.50 |" in text
+    one_seed = success_table.format_tables(success_table.pool_seeds(rows[:1]), methods[:1], [("one_leg", "low")])
+    assert "| HDFlow (ours) | 10 [3, 30] (2/20) |" in one_seed
+    for bad in ("0,x", "1,1"):
+        with pytest.raises(SystemExit, match="--seeds"):
+            success_table.parse_args(["main", "--seeds", bad])
+
+
 def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("# Results\n\nintro\n")
