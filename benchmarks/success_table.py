@@ -312,7 +312,7 @@ def success_percent(row: dict) -> tuple[float, float, float]:
 def success_text(row: dict) -> str:
     rate, low, high = success_percent(row)
     seeds = row.get("per_seed", [])
-    spread = "; by seed " + ", ".join(f"{s}/{n}" for _, s, n in seeds) if len(seeds) > 1 else ""
+    spread = "".join(f"; seed {seed}: {s}/{n}" for seed, s, n in seeds) if len(seeds) > 1 else ""
     return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']}{spread})"
 
 

@@ -93,7 +93,7 @@ def test_training_seeds_are_separate_runs_pooled_per_cell_with_each_seed_shown()
     assert (cell["successes"], cell["episodes"], cell["phases"], cell["eval_s_per_episode"]) == (7, 40, 3.5, 15.0)
     assert cell["per_seed"] == [(0, 2, 20), (3, 5, 20)]
     text = success_table.format_tables([cell], methods[:1], [("one_leg", "low")])
-    assert "| HDFlow (ours) | 18 [9, 32] (7/40; by seed 2/20, 5/20) |" in text and "| HDFlow (ours) | 3.50 |" in text
+    assert "| HDFlow (ours) | 18 [9, 32] (7/40; seed 0: 2/20; seed 3: 5/20) |" in text and "| HDFlow (ours) | 3.50 |" in text
     one_seed = success_table.format_tables(success_table.pool_seeds(rows[:1]), methods[:1], [("one_leg", "low")])
     assert "| HDFlow (ours) | 10 [3, 30] (2/20) |" in one_seed
     for bad in ("0,x", "1,1"):
