@@ -89,6 +89,9 @@ def main() -> None:
     segment_at = {int(step) for step in args.segment_at.split(",") if step}
     rows = trace(policy, pre, post, env, args.seed, args.steps, args.every, segment_at)
     segments, rows = [r for r in rows if "segment" in r], [r for r in rows if "segment" not in r]
+    if len(segments) < len(segment_at):
+        print(f"--segment-at: steps {sorted(segment_at - {r['step'] for r in segments})} were not reached (the "
+              "trace stops at --steps or where the episode ends)")
     has_subgoal = "subgoal" in rows[0]
     lines = [header(f"Closed-loop trace: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, seed {args.seed}; inference "
@@ -112,8 +115,9 @@ def main() -> None:
         lines.append(f"| {r['step']} | " + " | ".join(hand + [action] + part + [f"{yaw[0]:.0f} / {yaw[1]:.0f}", grip])
                      + " |\n")
     if segments:
-        lines.append("\nThe segment planned at a step (after that step's re-plan), its latents in order, decoded: "
-                     "the hand's (x, y, z) in cm; the first is the hand's next planned position.\n\n"
+        lines.append("\nThe segment the loop holds after a step's action, its latents in order, decoded: the hand's "
+                     "(x, y, z) in cm (planned at that step where the low level re-plans every step, as the CPU "
+                     "recipe does: the first is then the hand's next planned position).\n\n"
                      "| step | hand observed | planned segment |\n| --- | --- | --- |\n")
         lines += [f"| {r['step']} | {cm(r['hand'], (0, 1, 2))} | " + " ".join(cm(h, (0, 1, 2)) for h in r["segment"])
                   + " |\n" for r in segments]

@@ -8,9 +8,9 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
 - ``<table>.md``: the table in the paper's layout (methods x task/level: success % with its 95% Wilson interval and
   the episodes solved), phases completed per episode, the budgets, every command, machine and date (appended:
   earlier sections stay); the same section replaces this table's block in benchmarks/results/README.md;
-- ``<table>/<task>_<level>/<method>.json``: each evaluation's raw eval_info.json (``<method>_seed<n>.json`` with
-  several ``--seeds``: each method is then trained and evaluated once per seed, and a cell pools the seeds' episodes
-  and lists each seed's count, the spread the pooled interval does not show);
+- ``<table>/<task>_<level>/<method>_seed<n>.json``: each evaluation's raw eval_info.json, n its training seed
+  (with several ``--seeds`` each method is trained and evaluated once per seed, and a cell pools the seeds'
+  episodes and lists each seed's count, the spread the pooled interval does not show);
 - PNG plots: ``<table>_success.png`` (bars with intervals); ``planner_latency_vs_success.png`` (planner table);
   ``main_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
   planned_subgoals.py).
@@ -182,7 +182,7 @@ def method_flags(specs: list[str]) -> dict[str, list[str]]:
 
 @dataclass
 class Run:
-    """One method on one cell: its training and evaluation folders and commands."""
+    """One method on one cell at one training seed: its training and evaluation folders and commands."""
 
     method: Method
     task: str
@@ -280,8 +280,9 @@ def execute(run: Run, env: dict) -> dict:
 
 
 def pool_seeds(rows: list[dict]) -> list[dict]:
-    """One row per method and cell: the episodes of its training seeds pooled, each seed's count in "per_seed"
-    (the spread between seeds, which the pooled interval does not show); checkpoint and commands of its first seed."""
+    """One row per method and cell: the episodes of its training seeds pooled, each seed's (seed, successes,
+    episodes) in "per_seed" (the spread between seeds, which the pooled interval does not show). Its checkpoint,
+    commands, eval_info and seconds are its first seed's (the planner timing and the trace plot use that checkpoint)."""
     pooled: dict[tuple, dict] = {}
     for row in rows:
         key = (row["method"], row["task"], row["level"])
@@ -309,17 +310,18 @@ def success_percent(row: dict) -> tuple[float, float, float]:
     return 100 * row["successes"] / row["episodes"], 100 * low, 100 * high
 
 
-def success_text(row: dict) -> str:
+def success_text(row: dict, by_seed: bool = False) -> str:
+    """`by_seed`: each training seed's count after the pooled one (a pooled row's "per_seed")."""
     rate, low, high = success_percent(row)
-    seeds = row.get("per_seed", [])
-    spread = "".join(f"; seed {seed}: {s}/{n}" for seed, s, n in seeds) if len(seeds) > 1 else ""
+    spread = "".join(f"; seed {seed}: {s}/{n}" for seed, s, n in row["per_seed"]) if by_seed else ""
     return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']}{spread})"
 
 
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
-                  latency_ms: dict[str, float] | None = None) -> str:
+                  latency_ms: dict[str, float] | None = None, by_seed: bool = False) -> str:
     """The success table (methods x cells), then phases completed per episode; planner table: + ms per step.
-    A method/cell without a row (--finished-only) reads "not run"."""
+    A method/cell without a row (--finished-only) reads "not run". `by_seed` (rows from pool_seeds, several
+    training seeds asked for): each cell also lists its seeds' counts, even when only one of them has finished."""
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     names = [cell_name(*c) for c in cells]
     extra = ["ms per planning step", "eval s per episode"] if latency_ms is not None else []
@@ -330,15 +332,18 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
 
     text = "| method | " + " | ".join(names + extra) + " |\n" + "| --- " * (1 + len(names) + len(extra)) + "|\n"
     for m in methods:
-        cols = [cell(m, c, success_text) for c in cells]
+        cols = [cell(m, c, lambda r: success_text(r, by_seed)) for c in cells]
         if latency_ms is not None:
             own = [by_key[(m.name, *c)]["eval_s_per_episode"] for c in cells if (m.name, *c) in by_key]
             ms = latency_ms.get(m.name)  # finished HDFlow checkpoints only
             cols += ["n/a" if ms is None else f"{ms:.0f}", f"{statistics.fmean(own):.0f}" if own else NOT_RUN]
         text += f"| {m.label} | " + " | ".join(cols) + " |\n"
-    text += "\nSuccess %, its 95% Wilson interval and the episodes solved (with several training seeds: their " \
-            "episodes pooled, then each seed's count).\n\nPhases completed per episode (the env rewards each " \
-            "completed assembly phase with 1):\n\n"
+    text += "\nSuccess %, its 95% Wilson interval and the episodes solved."
+    if by_seed:
+        text += (" Training seeds: their episodes pooled, then each seed's count. Every seed is evaluated on the same "
+                 "env seeds, so the pooled interval (which takes the episodes as independent) is narrower than what "
+                 "another set of env seeds or training seeds would give: the seeds' counts show their spread.")
+    text += "\n\nPhases completed per episode (the env rewards each completed assembly phase with 1):\n\n"
     text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
     for m in methods:
         text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: f"{r['phases']:.2f}") for c in cells) + " |\n"
@@ -369,7 +374,7 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
                  f"load average just before was {timing_load:.1f} on {os.cpu_count()} cores (it lags: runs that just "
                  "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's "
                  "wall time per episode (with the other runs in parallel).\n\n")
-    text += format_tables(pool_seeds(rows), methods, cells, latency_ms)
+    text += format_tables(pool_seeds(rows), methods, cells, latency_ms, by_seed=len(args.seeds) > 1)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
     text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
              + "".join(f"- {r['label']}, {r['task']} {r['level']}, seed {r['seed']}: {r['train_s']:.0f} s + "
@@ -404,9 +409,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--seeds", default="0", help="comma-separated lerobot-train seeds: every method is trained "
                    "and evaluated once per seed, and each cell pools their episodes")
+    p.add_argument("--seed", help=argparse.SUPPRESS)  # named, so that argparse does not take it for --seeds
     p.add_argument("--record-seed", type=int, default=0,
                    help="the recorder's seed (a recording made with another is an error, never reused)")
-    p.add_argument("--episodes", type=int, default=50, help="lerobot-eval episodes per cell")
+    p.add_argument("--episodes", type=int, default=50, help="lerobot-eval episodes per cell and training seed")
     p.add_argument("--eval-seed", type=int, default=30_000)
     p.add_argument("--eval-batch-size", type=int, default=1)
     p.add_argument("--episode-length", type=int, default=None, help="eval episode limit (default: the task's)")
@@ -428,6 +434,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if min(args.steps, args.episodes, args.batch_size, args.parallel) < 1:
         raise SystemExit("--steps, --episodes, --batch-size and --parallel must be >= 1")
+    if args.seed is not None:
+        raise SystemExit("--seed is now two flags: --seeds (lerobot-train's, e.g. 0,1,2) and --record-seed (the "
+                         "recorder's; before, --seed set both)")
     try:
         args.seeds = [int(seed) for seed in args.seeds.split(",")]
     except ValueError:
@@ -447,7 +456,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     started = now(), machine_info()  # the code and the load the runs start with
     for task, level in [] if args.finished_only else cells:
         root = data_root(args, task, level)
-        if not dataset_is_complete(root, task, level, args.record_seed, args.max_episode_steps):
+        if not dataset_is_complete(root, task, level, args.record_seed, args.max_episode_steps,
+                                   fix="pass --record-seed (and --max-episode-steps) as recorded, or another --data-dir"):
             print(f"[{now()}] recording {root}", flush=True)
             cmd = record_command(task, level, args.successes, args.failures, args.perturbation, root,
                                  f"local/{task}_{level}_bench", args.record_seed, args.parallel, args.max_episode_steps)
@@ -465,8 +475,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     out = args.results_dir
     for row in run_rows:
-        seed = f"_seed{row['seed']}" if len(args.seeds) > 1 else ""
-        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}{seed}.json"
+        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}_seed{row['seed']}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(row["eval_info"], raw)
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run

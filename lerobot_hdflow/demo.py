@@ -117,10 +117,13 @@ def eval_command(checkpoint: Path, task: str, randomness: str, episodes: int, ba
             *limit, *policy_overrides]
 
 
-def dataset_is_complete(root: Path, task: str, randomness: str, seed: int, max_episode_steps: int | None) -> bool:
+def dataset_is_complete(root: Path, task: str, randomness: str, seed: int, max_episode_steps: int | None,
+                        fix: str = "pass the --seed and --max-episode-steps it was recorded with, or another --out",
+                        ) -> bool:
     """A LeRobotDataset the recorder finished (its metadata is written last, atomically), recorded with the
     observations the env reports now. Its folder's name says the task, level, quotas and perturbation; a finished
-    one recorded with another seed or episode limit, or an older convention, is an error, never overwritten."""
+    one recorded with another seed or episode limit, or an older convention, is an error (`fix`: the caller's flags
+    that avoid it), never overwritten."""
     if not ((root / "meta" / "info.json").is_file() and (root / "meta" / "episodes").is_dir()):
         return False
     info = root / RECORDING_INFO
@@ -130,7 +133,7 @@ def dataset_is_complete(root: Path, task: str, randomness: str, seed: int, max_e
         summary, {"seed": seed, "settings": settings})
     if mismatch:
         raise SystemExit(f"The dataset {root} cannot be reused: {mismatch}. Move it away or delete it "
-                         "(it is then recorded again), or pass another --out.")
+                         f"(it is then recorded again), or {fix}.")
     return True
 
 

@@ -63,9 +63,16 @@ def observation_version_mismatch(summary: dict) -> str | None:
 
 def recording_mismatch(summary: dict, wanted: dict) -> str | None:
     """Which of the `wanted` RECORDING_INFO fields (e.g. seed, settings) a recording's summary differs in, as
-    "name: recorded X, asked Y"; None if it has them all."""
-    different = [f"{name}: recorded {summary.get(name)!r}, asked {value!r}"
-                 for name, value in wanted.items() if summary.get(name) != value]
+    "name: recorded X, asked Y" (a dict field by its differing keys, "settings.max_episode_steps: ..."); None if
+    it has them all."""
+    different = []
+    for name, value in wanted.items():
+        recorded = summary.get(name)
+        if isinstance(value, dict) and isinstance(recorded, dict):
+            different += [f"{name}.{key}: recorded {recorded.get(key)!r}, asked {value.get(key)!r}"
+                          for key in sorted(value.keys() | recorded.keys()) if recorded.get(key) != value.get(key)]
+        elif recorded != value:
+            different.append(f"{name}: recorded {recorded!r}, asked {value!r}")
     return "; ".join(different) or None
 
 

@@ -92,13 +92,16 @@ def test_training_seeds_are_separate_runs_pooled_per_cell_with_each_seed_shown()
     (cell,) = success_table.pool_seeds(rows)
     assert (cell["successes"], cell["episodes"], cell["phases"], cell["eval_s_per_episode"]) == (7, 40, 3.5, 15.0)
     assert cell["per_seed"] == [(0, 2, 20), (3, 5, 20)]
-    text = success_table.format_tables([cell], methods[:1], [("one_leg", "low")])
+    text = success_table.format_tables([cell], methods[:1], [("one_leg", "low")], by_seed=True)
     assert "| HDFlow (ours) | 18 [9, 32] (7/40; seed 0: 2/20; seed 3: 5/20) |" in text and "| HDFlow (ours) | 3.50 |" in text
+    assert "the same env seeds, so the pooled interval" in text
     one_seed = success_table.format_tables(success_table.pool_seeds(rows[:1]), methods[:1], [("one_leg", "low")])
-    assert "| HDFlow (ours) | 10 [3, 30] (2/20) |" in one_seed
+    assert "| HDFlow (ours) | 10 [3, 30] (2/20) |" in one_seed and "pooled interval" not in one_seed
     for bad in ("0,x", "1,1"):
         with pytest.raises(SystemExit, match="--seeds"):
             success_table.parse_args(["main", "--seeds", bad])
+    with pytest.raises(SystemExit, match="--seed is now two flags: --seeds .* and --record-seed"):
+        success_table.parse_args(["main", "--seed", "1"])  # not argparse's abbreviation of --seeds
 
 
 def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
@@ -142,7 +145,7 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
     results = tmp_path / "results" / "success_table"
     assert [(r["method"], r["episodes"]) for r in rows] == [("hdflow", 2), ("bc_mlp", 2)]
     for row in rows:
-        raw = json.loads((results / "main" / "one_leg_low" / f"{row['method']}.json").read_text())
+        raw = json.loads((results / "main" / "one_leg_low" / f"{row['method']}_seed0.json").read_text())
         assert raw == json.loads(Path(row["eval_info"]).read_text()) and raw["overall"]["n_episodes"] == 2
         assert shlex.split(row["train_command"])[0] == "lerobot-train" and "--steps=4" in row["train_command"]
         assert "--seed=30000" in row["eval_command"] and "--eval.n_episodes=2" in row["eval_command"]
@@ -152,12 +155,17 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
     for png in ("main_success.png", "main_planned_subgoals.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-    # The table so far of a larger grid: ACT has not run, and --finished-only does not run it.
-    so_far = success_table.main(["main", "--methods", "hdflow,act,bc_mlp", "--finished-only", "--trace-steps", "12",
-                                 *common])
-    assert [(r["method"], r["train_s"], r["eval_s"]) for r in so_far] == [("hdflow", 0, 0), ("bc_mlp", 0, 0)]
-    assert f"| {METHOD_LABELS['act']} | not run |" in (results / "main.md").read_text()
+    # The table so far of a larger grid: ACT and training seed 1 have not run, and --finished-only runs neither.
+    so_far = success_table.main(["main", "--methods", "hdflow,act,bc_mlp", "--seeds", "0,1", "--finished-only",
+                                 "--trace-steps", "12", *common])
+    assert [(r["method"], r["seed"], r["train_s"], r["eval_s"]) for r in so_far] == [("hdflow", 0, 0, 0),
+                                                                                      ("bc_mlp", 0, 0, 0)]
+    section = (results / "main.md").read_text().split("# Success table")[-1]
+    assert f"| {METHOD_LABELS['act']} | not run |" in section and "training seeds 0, 1" in section
+    for row in so_far:  # a cell shows which seeds its count comes from, though only one has finished
+        assert f"({row['successes']}/2; seed 0: {row['successes']}/2) |" in section
     assert not (tmp_path / "out" / "runs" / "one_leg_low" / "act_steps4_bs4_seed0").exists()
+    assert not (tmp_path / "out" / "runs" / "one_leg_low" / "hdflow_steps4_bs4_seed1").exists()
 
     planner = success_table.main(["planner", "--methods", "hdflow,fd", "--latency-repeats", "2", *common])
     assert planner[0]["train_s"] == 0.0 and planner[0]["eval_s"] == 0.0  # the main table's HDFlow run, reused

@@ -47,13 +47,15 @@ def test_an_older_recording_is_refused_with_the_fix_and_left_alone(tmp_path):
 
 
 @pytest.mark.parametrize(("asked", "named"), [({"seed": 1}, r"seed: recorded 0, asked 1"),
-                                              ({"max_episode_steps": 300}, r"settings: recorded .*'max_episode_steps': None"),
-                                              ({"task": "lamp"}, r"settings: recorded .*'task': 'one_leg'")])
+                                              ({"max_episode_steps": 300},
+                                               r"settings\.max_episode_steps: recorded None, asked 300"),
+                                              ({"task": "lamp"}, r"settings\.task: recorded 'one_leg', asked 'lamp'")])
 def test_a_recording_made_with_other_settings_is_refused_and_left_alone(tmp_path, asked, named):
     """Its folder name does not tell seeds or episode limits apart: reusing it would train on another recording
     than the one asked for."""
     root = finished_recording(tmp_path / "ds", **as_recorded())
     before = (root / RECORDING_INFO).read_text()
-    with pytest.raises(SystemExit, match=named + r".*Move it away or delete it"):
+    with pytest.raises(SystemExit, match=named + r"\. Move it away or delete it .* or pass the --seed and "
+                                                 r"--max-episode-steps it was recorded with, or another --out"):
         dataset_is_complete(root, **{**ASKED, **asked})
     assert (root / RECORDING_INFO).read_text() == before
