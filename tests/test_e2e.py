@@ -95,14 +95,14 @@ def test_cpu_config_evaluates_in_simulation_during_training(recorded, tmp_path):
 
 def test_demo_driver_reuses_a_recorded_dataset_trains_evaluates_and_summarises(recorded, tmp_path):
     """`python -m lerobot_hdflow.demo` itself, at a tiny budget, on the mini dataset placed where the demo
-    looks for an earlier recording (so it is reused, not re-recorded)."""
+    looks for an earlier recording, with the episode limit it was recorded with (so it is reused, not re-recorded)."""
     out = tmp_path / "demo"
     (out / "data").mkdir(parents=True)
     (out / "data" / "one_leg_low_s2_f1_p0").symlink_to(recorded)  # the mini dataset is the plain script's
     samplers = [f"--policy-flag={flag.removeprefix('--policy.')}" for flag in FAST_SAMPLERS]
     output = run([sys.executable, "-m", "lerobot_hdflow.demo", "--out", str(out), "--successes", "2",
-                  "--failures", "1", "--perturbation", "0", "--steps", "4", "--batch-size", "4", "--eval-episodes", "2",
-                  "--eval-episode-length", "10", "--workers", "1", *samplers])
+                  "--failures", "1", "--perturbation", "0", "--max-episode-steps", "400", "--steps", "4",
+                  "--batch-size", "4", "--eval-episodes", "2", "--eval-episode-length", "10", "--workers", "1", *samplers])
     assert "Reusing the dataset recorded earlier" in output, output[-3000:]
     assert re.search(r"HDFlow on one_leg \(low\): \d+\.\d% success over 2 episodes, \d+\.\d\d phases", output)
     summary = json.loads(next((out / "runs").glob("*/demo_summary.json")).read_text())
