@@ -281,7 +281,7 @@ def execute(run: Run, env: dict) -> dict:
 
 def pool_seeds(rows: list[dict]) -> list[dict]:
     """One row per method and cell: the episodes of its training seeds pooled, each seed's (seed, successes,
-    episodes) in "per_seed" (the spread between seeds, which the pooled interval does not show). Its checkpoint,
+    episodes, phases) in "per_seed" (the spread between seeds, which the pooled interval does not show). Its checkpoint,
     commands, eval_info and seconds are its first seed's (the planner timing and the trace plot use that checkpoint)."""
     pooled: dict[tuple, dict] = {}
     for row in rows:
@@ -289,7 +289,7 @@ def pool_seeds(rows: list[dict]) -> list[dict]:
         if key not in pooled:
             pooled[key] = {**row, "per_seed": [], "phases": 0.0, "successes": 0, "episodes": 0, "eval_s_per_episode": 0.0}
         cell = pooled[key]
-        cell["per_seed"].append((row["seed"], row["successes"], row["episodes"]))
+        cell["per_seed"].append((row["seed"], row["successes"], row["episodes"], row["phases"]))
         for name in ("phases", "eval_s_per_episode"):  # means over all the cell's episodes
             cell[name] += row[name] * row["episodes"]
         cell["successes"] += row["successes"]
@@ -313,8 +313,16 @@ def success_percent(row: dict) -> tuple[float, float, float]:
 def success_text(row: dict, by_seed: bool = False) -> str:
     """`by_seed`: each training seed's count after the pooled one (a pooled row's "per_seed")."""
     rate, low, high = success_percent(row)
-    spread = "".join(f"; seed {seed}: {s}/{n}" for seed, s, n in row["per_seed"]) if by_seed else ""
+    spread = "".join(f"; seed {seed}: {s}/{n}" for seed, s, n, _ in row["per_seed"]) if by_seed else ""
     return f"{rate:.0f} [{low:.0f}, {high:.0f}] ({row['successes']}/{row['episodes']}{spread})"
+
+
+def phases_text(row: dict, by_seed: bool = False) -> str:
+    """Phases completed per episode; `by_seed`: each training seed's too (as success_text)."""
+    text = f"{row['phases']:.2f}"
+    if by_seed:
+        text += " (" + "; ".join(f"seed {seed}: {phases:.2f}" for seed, _, _, phases in row["per_seed"]) + ")"
+    return text
 
 
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
@@ -346,7 +354,7 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
     text += "\n\nPhases completed per episode (the env rewards each completed assembly phase with 1):\n\n"
     text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
     for m in methods:
-        text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: f"{r['phases']:.2f}") for c in cells) + " |\n"
+        text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: phases_text(r, by_seed)) for c in cells) + " |\n"
     return text + "\n"
 
 

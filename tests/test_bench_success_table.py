@@ -91,12 +91,14 @@ def test_training_seeds_are_separate_runs_pooled_per_cell_with_each_seed_shown()
              "phases": p, "eval_s_per_episode": e} for seed, s, p, e in [(0, 2, 3.0, 10.0), (3, 5, 4.0, 20.0)]]
     (cell,) = success_table.pool_seeds(rows)
     assert (cell["successes"], cell["episodes"], cell["phases"], cell["eval_s_per_episode"]) == (7, 40, 3.5, 15.0)
-    assert cell["per_seed"] == [(0, 2, 20), (3, 5, 20)]
+    assert cell["per_seed"] == [(0, 2, 20, 3.0), (3, 5, 20, 4.0)]
     text = success_table.format_tables([cell], methods[:1], [("one_leg", "low")], by_seed=True)
-    assert "| HDFlow (ours) | 18 [9, 32] (7/40; seed 0: 2/20; seed 3: 5/20) |" in text and "| HDFlow (ours) | 3.50 |" in text
+    assert "| HDFlow (ours) | 18 [9, 32] (7/40; seed 0: 2/20; seed 3: 5/20) |" in text
+    assert "| HDFlow (ours) | 3.50 (seed 0: 3.00; seed 3: 4.00) |" in text
     assert "the same env seeds, so the pooled interval" in text
     one_seed = success_table.format_tables(success_table.pool_seeds(rows[:1]), methods[:1], [("one_leg", "low")])
     assert "| HDFlow (ours) | 10 [3, 30] (2/20) |" in one_seed and "pooled interval" not in one_seed
+    assert "| HDFlow (ours) | 3.00 |" in one_seed
     for bad in ("0,x", "1,1"):
         with pytest.raises(SystemExit, match="--seeds"):
             success_table.parse_args(["main", "--seeds", bad])
