@@ -377,11 +377,11 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
              f"{sum(r['train_s'] + r['eval_s'] for r in rows):.0f} s summed over the runs (reused runs count 0)\n\n")
     if latency_ms is not None:
         text += (f"ms per planning step: median of {args.latency_repeats} re-plans (high level + segment; fd: its flat "
-                 f"trajectory) from the first observation of the first evaluation seed, one thread, each method's first "
-                 f"cell and training seed; the 1-minute "
-                 f"load average just before was {timing_load:.1f} on {os.cpu_count()} cores (it lags: runs that just "
-                 "finished count in it; anything else running slows the timing); eval s per episode: lerobot-eval's "
-                 "wall time per episode (with the other runs in parallel).\n\n")
+                 "trajectory) from the first observation of the first evaluation seed, one thread, each method's "
+                 f"first cell and training seed; the 1-minute load average just before was {timing_load:.1f} on "
+                 f"{os.cpu_count()} cores (it lags: runs that just finished count in it; anything else running slows "
+                 "the timing); eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
+                 "parallel).\n\n")
     text += format_tables(pool_seeds(rows), methods, cells, latency_ms, by_seed=len(args.seeds) > 1)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
     text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
