@@ -38,6 +38,7 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(cells) * len(methods) / 2), 4))
     width = 0.8 / len(methods)
+    any_seed_dots = False
     for i, m in enumerate(methods):
         ran = [j for j, c in enumerate(cells) if (m.name, *c) in by_key]  # --finished-only: gaps for the rest
         stats = [_rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
@@ -45,12 +46,20 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
         errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
         if ran:  # a method's colour is its place in the table, whichever methods have run
             ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label, color=f"C{i % 10}")
+        for xj, j in zip(x, ran):  # pooled training seeds: each seed's own rate as a dot on its bar
+            seeds = by_key[(m.name, *cells[j])].get("per_seed", [])
+            if len(seeds) > 1:
+                ax.plot([xj] * len(seeds), [100 * won / eps for _, won, eps, _ in seeds], "k.", markersize=5,
+                        label="a training seed" if not any_seed_dots else None)
+                any_seed_dots = True
     ax.set_xticks(np.arange(len(cells)), [f"{t}\n{level}" for t, level in cells])
     ax.set_xlim(-0.5, len(cells) - 0.5)
     ax.set_ylabel("success % (95% interval)")
     ax.set_ylim(0, 100)
-    n = rows[0]["episodes"]
-    ax.set_title(f"Success by method, {n} episodes per bar")
+    counts = sorted({r["episodes"] for r in rows})
+    n = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+    ax.set_title(f"Success by method, {n} episodes per bar" + ("; dots: each training seed" if any_seed_dots else ""),
+                 fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
