@@ -112,6 +112,8 @@ def subgoal_method(k: int) -> Method:
     """HDFlow with K subgoals over the CPU recipe's plan span K x H (H = span / K, at least 1)."""
     span = HDFlowConfig.num_subgoals * CPU_POLICY_FLAGS["subgoal_interval"]
     h = max(1, round(span / k))
+    if k == HDFlowConfig.num_subgoals:  # the recipe itself: the same run as the other tables' hdflow row
+        return hdflow_method("hdflow", f"HDFlow, K = {k} (H = {h})")
     # What the recipe sets in steps is capped at H: each must stay within one segment.
     capped = {name: min(CPU_POLICY_FLAGS[name], h) for name in ("replan_interval", "idm_target_offset", "idm_lookahead")}
     return hdflow_method(f"hdflow-K{k}", f"HDFlow, K = {k} (H = {h})", num_subgoals=k, subgoal_interval=h, **capped)

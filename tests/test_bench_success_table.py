@@ -54,6 +54,10 @@ def test_rows_name_their_variants_and_k_spans_the_same_plan():
     for k in (10, 20, 30):
         config = config_of(success_table.subgoal_method(k))
         assert config.num_subgoals == k and abs(config.num_subgoals * config.subgoal_interval - 400) <= k / 2
+    # the recipe's own K is the hdflow row (its run folder and command), not a second training of it
+    recipe = success_table.subgoal_method(20)
+    assert recipe.name == "hdflow" and recipe.policy_flags(5000, 0.6, []) == \
+        success_table.METHODS["hdflow"].policy_flags(5000, 0.6, [])
     baseline = success_table.METHODS["act"].policy_flags(100, 0.6, ["chunk_size=10"])
     assert baseline[0] == "--policy.type=act" and baseline[-1] == "--policy.chunk_size=10"
     with pytest.raises(SystemExit, match="unknown method"):
