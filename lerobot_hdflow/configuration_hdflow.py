@@ -24,6 +24,7 @@ VALID_PROJECTION_DENOISERS = ("guided_sample", "reverse_step")
 VALID_STAGE1_WINDOWS = ("memory", "loader")
 VALID_IDM_EPISODES = ("all", "successful")
 VALID_SEGMENT_CLOCKS = ("segment", "subgoal")
+VALID_IDM_TARGETS = ("step", "ahead")
 
 # Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
 # each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
@@ -82,7 +83,7 @@ class HDFlowConfig(PreTrainedConfig):
     z_{t+1} the planned next latent) or "planned" (open loop along the planned segment).
     ``idm_target_offset`` k > 1 (off by default) makes z_{t+1} the planned latent k steps ahead brought
     back to one step, z_t + (z_{t+k} - z_t) / k (the targets an IDM refit with ``idm_lookahead`` >= k
-    was trained on).
+    was trained on); with ``idm_target="ahead"`` the IDM reads that latent itself and k, a_t = IDM(z_t, z_{t+k}, k).
     """
 
     # ----- Inputs / outputs -----
@@ -159,6 +160,11 @@ class HDFlowConfig(PreTrainedConfig):
     # Pairs per stage-2 step for that refit: the IDM is a small MLP, so a batch many times the planners' costs little,
     # and at the planners' 32 it stays under-fit in a CPU budget of a few thousand steps (closed_loop_probe.md).
     idm_lookahead_batch_size: int = 1024
+    # What that refit's IDM reads as its target: "step", the point one step along the line above (an MLP on the
+    # pair, as the paper's); "ahead", the latent k steps ahead itself and k (a multi-step inverse dynamics model).
+    # A "step" target cannot tell a one-step move from the first step of a k-step path, whose first action may
+    # differ (a back-off before a lift: benchmarks/results/closed_loop_trace.md, lamp).
+    idm_target: str = "step"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -261,6 +267,7 @@ class HDFlowConfig(PreTrainedConfig):
             "stage1_windows": (self.stage1_windows, VALID_STAGE1_WINDOWS),
             "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
             "segment_clock": (self.segment_clock, VALID_SEGMENT_CLOCKS),
+            "idm_target": (self.idm_target, VALID_IDM_TARGETS),
         }
         for name, (value, valid) in choices.items():
             if value not in valid:
@@ -300,6 +307,12 @@ class HDFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"`idm_lookahead` ({self.idm_lookahead}) cannot exceed `subgoal_interval` ({self.subgoal_interval}): "
                 "stage 2 draws its IDM targets at most one segment ahead."
+            )
+        if self.idm_target == "ahead" and not 1 < self.idm_lookahead >= self.idm_target_offset:
+            raise ValueError(
+                f"`idm_target='ahead'` trains the IDM on latents up to `idm_lookahead` steps ahead in stage 2 and "
+                f"reads the one `idm_target_offset` steps ahead: it needs idm_lookahead > 1 and >= idm_target_offset, "
+                f"got {self.idm_lookahead} and {self.idm_target_offset} (e.g. --policy.idm_lookahead=20)."
             )
         if self.idm_target_offset > self.subgoal_interval:
             raise ValueError(

@@ -265,7 +265,8 @@ class LatentDataset:
 
     def sample_lookahead_pairs(self, batch_size: int, max_lookahead: int, successful_only: bool,
                                generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """IDM targets on the straight line towards the latent k ~ U{1..max_lookahead} steps ahead, labelled a_t."""
+        """IDM targets on the straight line towards the latent k ~ U{1..max_lookahead} steps ahead, labelled a_t
+        ("z_target"), and that latent itself with its k ("z_ahead", "offset") for a multi-step IDM."""
         if not 1 <= max_lookahead <= self.segment_length:
             raise ValueError(f"max_lookahead must be in [1, {self.segment_length}], got {max_lookahead}.")
         episodes = self._episodes(True if successful_only else None, batch_size, generator)
@@ -273,7 +274,8 @@ class LatentDataset:
         k = torch.randint(1, max_lookahead + 1, (batch_size,), generator=generator).to(t.device)
         z_t = self.latents[t]
         step = (self.latents[t + k] - z_t) / k[:, None].to(z_t.dtype)
-        return {"z_t": z_t, "z_target": z_t + step, "action": self.actions[t]}
+        return {"z_t": z_t, "z_target": z_t + step, "z_ahead": self.latents[t + k], "offset": k,
+                "action": self.actions[t]}
 
     def manifold_bank(self, size: int, seed: int = 0) -> Tensor:
         """`size` successful plans (at most one per start state) from seeded random starts."""

@@ -80,6 +80,7 @@ def make_world_model(config: HDFlowConfig, from_checkpoint: bool = False) -> Wor
         lambda_wm=config.lambda_wm, lambda_idm=config.lambda_idm, lambda_contrastive=config.contrastive_weight,
         contrastive_dim=config.contrastive_projection_dim, contrastive_temperature=config.contrastive_temperature,
         idm_hidden_dim=config.idm_hidden_dim, idm_num_layers=config.idm_num_layers,
+        idm_max_offset=config.idm_lookahead if config.idm_target == "ahead" else None,
         idm_successful_only=config.idm_episodes == "successful",
         goal_warmup_steps=config.goal_warmup_steps,
     )  # fmt: skip
@@ -424,7 +425,10 @@ class HDFlowPolicy(PreTrainedPolicy):
             # Raw latents, as the IDM reads them at inference; no other network sees this term, so it needs no weight.
             pairs = data.sample_lookahead_pairs(cfg.idm_lookahead_batch_size, cfg.idm_lookahead,
                                                 cfg.idm_episodes == "successful")
-            error = self.world_model.inverse_dynamics.squared_error(pairs["z_t"], pairs["z_target"], pairs["action"])
+            ahead = cfg.idm_target == "ahead"
+            error = self.world_model.inverse_dynamics.squared_error(
+                pairs["z_t"], pairs["z_ahead" if ahead else "z_target"], pairs["action"],
+                pairs["offset"] if ahead else None)
             weighted["idm_lookahead_loss"] = (1.0, error.mean())
         loss = sum(weight * value for weight, value in weighted.values())
         logged = {"loss": loss, **{k: v for k, (_, v) in weighted.items()}, **diagnostics}
@@ -548,24 +552,28 @@ class HDFlowPolicy(PreTrainedPolicy):
             replan |= rms_distance(self._latent, expected) > cfg.plan_drift_distance
         return replan
 
-    def _idm_inputs(self, steps: Tensor) -> tuple[Tensor, Tensor]:
-        """(z_t, z_{t+1}) for the next action of each row, `steps` actions into its segment; with
-        idm_target_offset k, z_{t+1} = z_t + (z_{t+k} - z_t) / k, k shortened where the segment ends sooner."""
+    def _idm_inputs(self, steps: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """(z_t, z_{t+1}, None) for the next action of each row, `steps` actions into its segment; with
+        idm_target_offset k, z_{t+1} = z_t + (z_{t+k} - z_t) / k, k shortened where the segment ends sooner
+        (idm_target "ahead": (z_t, z_{t+k}, k))."""
         if self.config.idm_current_latent == "filtered":
             z_now = self._latent
         else:
             rows = torch.arange(self._segment.shape[0], device=self._segment.device)
             z_now = torch.where((steps > 0)[:, None], self._segment[rows, (steps - 1).clamp(min=0)], self._plan_start)
-        return z_now, self._idm_target(z_now, steps)
+        return z_now, *self._idm_target(z_now, steps)
 
-    def _idm_target(self, z_now: Tensor, steps: Tensor) -> Tensor:
-        """The latent the IDM reads as z_{t+1} for rows `steps` actions into their segment (see _idm_inputs)."""
+    def _idm_target(self, z_now: Tensor, steps: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The latent the IDM reads as its target for rows `steps` actions into their segment, and how many steps
+        ahead it is where the IDM reads that (idm_target "ahead"; else None; see _idm_inputs)."""
         rows = torch.arange(self._segment.shape[0], device=self._segment.device)
         if self.config.idm_target_offset == 1:
-            return self._segment[rows, steps]
+            return self._segment[rows, steps], (torch.ones_like(steps) if self.config.idm_target == "ahead" else None)
         ahead = (steps + self.config.idm_target_offset - 1).clamp(max=self._segment.shape[1] - 1)
-        offset = (ahead - steps + 1).to(z_now.dtype)[:, None]
-        return z_now + (self._segment[rows, ahead] - z_now) / offset
+        offset = ahead - steps + 1
+        if self.config.idm_target == "ahead":
+            return self._segment[rows, ahead], offset
+        return z_now + (self._segment[rows, ahead] - z_now) / offset.to(z_now.dtype)[:, None], None
 
     def _start_step(self, batch: Mapping[str, Tensor]) -> None:
         latent = self._observe(batch)
@@ -588,8 +596,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             new_segment = self._rows_to_replan_segment() & ~replan
             if bool(new_segment.any()):
                 self._replan_segments(torch.nonzero(new_segment).squeeze(1))
-            z_now, z_next = self._idm_inputs(self._segment_step)
-            action = self.world_model.inverse_dynamics(z_now, z_next)
+            action = self.world_model.inverse_dynamics(*self._idm_inputs(self._segment_step))
             self._steps_done += 1
             self._segment_step += 1
             self._prev_action = action
@@ -600,16 +607,17 @@ class HDFlowPolicy(PreTrainedPolicy):
 
         The chunk is open loop after its first action (future filtered latents are unknown): action i
         maps planned latent i-1 (the current latent for i = 0) to planned latent i (or one step towards
-        latent i + k - 1 with idm_target_offset k). The policy assumes the
+        latent i + k - 1 with idm_target_offset k, or to that latent with idm_target "ahead"). The policy assumes the
         whole chunk is executed before the next call.
         """
         with torch.inference_mode(False), torch.no_grad():
             self._start_step(self._outside_inference_mode(batch))
             self._plan(torch.arange(self._latent.shape[0], device=self._latent.device))
             previous = torch.cat([self._latent[:, None], self._segment[:, :-1]], dim=1)
-            targets = torch.stack([self._idm_target(previous[:, i], torch.full_like(self._steps_done, i))
-                                   for i in range(self._segment.shape[1])], dim=1)
-            actions = self.world_model.inverse_dynamics(previous, targets)
+            targets, offsets = zip(*[self._idm_target(previous[:, i], torch.full_like(self._steps_done, i))
+                                     for i in range(self._segment.shape[1])], strict=True)
+            offset = None if offsets[0] is None else torch.stack(offsets, dim=1)
+            actions = self.world_model.inverse_dynamics(previous, torch.stack(targets, dim=1), offset)
             self._steps_done[:] = self._segment.shape[1]
             self._segment_step[:] = self._segment.shape[1]
             self._prev_action = actions[:, -1]
@@ -660,11 +668,14 @@ class HDFlowPolicy(PreTrainedPolicy):
             "ode": f"{c.ode_solver}, {c.ode_steps} steps", "goal_tasks": c.goal_tasks, "success_key": c.success_key,
             "planner_weights": self._planner_weights_description(),
             "idm_targets": ("recorded consecutive latents (stage 1)" if c.idm_lookahead == 1 else
-                            f"recorded consecutive latents (stage 1), refit in stage 2 on targets towards the latent "
-                            f"up to {c.idm_lookahead} steps ahead"),
+                            f"recorded consecutive latents (stage 1), refit in stage 2 on "
+                            + ("targets towards the latent" if c.idm_target == "step" else
+                               "the latent and its number of steps (a multi-step IDM),")
+                            + f" up to {c.idm_lookahead} steps ahead"),
             "segment_replanning": self._segment_replanning_description(),
             "idm_reads": ("the planned next latent" if c.idm_target_offset == 1 else
-                          f"one step towards the planned latent {c.idm_target_offset} steps ahead"),
+                          f"one step towards the planned latent {c.idm_target_offset} steps ahead"
+                          if c.idm_target == "step" else f"the planned latent {c.idm_target_offset} steps ahead"),
         }
         template = files("lerobot_hdflow").joinpath("model_card_template.md").read_text(encoding="utf-8")
         # No card.validate(): it asks the Hub to check the metadata (offline runs must work); push_to_hub

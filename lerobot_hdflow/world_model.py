@@ -276,6 +276,7 @@ class WorldModel(nn.Module):
         lambda_wm, lambda_idm, lambda_contrastive: loss weights (paper: 1.0, 0.1, 0.1).
         contrastive_dim, contrastive_temperature: projection head f output width and tau.
         idm_hidden_dim, idm_num_layers: inverse dynamics MLP size.
+        idm_max_offset: None for the paper's one-step IDM; k_max for a multi-step one (inverse_dynamics.py).
         idm_successful_only: fit L_IDM on the transitions of successful episodes only (the paper's
             expectation does not name its data; the planners only ever ask the IDM for successful-like
             transitions, and the random actions of failed episodes' noise bursts are noise to it).
@@ -314,6 +315,7 @@ class WorldModel(nn.Module):
         contrastive_temperature: float = 0.1,
         idm_hidden_dim: int = 512,
         idm_num_layers: int = 2,
+        idm_max_offset: int | None = None,
         idm_successful_only: bool = False,
         goal_warmup_steps: int = 4,
     ):
@@ -351,7 +353,8 @@ class WorldModel(nn.Module):
                                           cnn_channels=cnn_channels, image_size=decoder_image_size,
                                           reduction=recon_reduction)
         self.contrastive_head = mlp(self.latent_dim, hidden_dim, contrastive_dim, 1)
-        self.inverse_dynamics = InverseDynamics(self.latent_dim, action_dim, idm_hidden_dim, idm_num_layers)
+        self.inverse_dynamics = InverseDynamics(self.latent_dim, action_dim, idm_hidden_dim, idm_num_layers,
+                                                idm_max_offset)
 
     # ----- filtering API -------------------------------------------------------------------------
     def initial_state(self, batch_size: int) -> State:

@@ -1,5 +1,6 @@
-"""Inverse dynamics model a_t = MLP(z_t, z_{t+1})."""
+"""Inverse dynamics models: a_t = MLP(z_t, z_{t+1}) and the multi-step a_t = MLP(z_t, z_{t+k}, k)."""
 
+import pytest
 import torch
 
 from lerobot_hdflow.inverse_dynamics import InverseDynamics
@@ -49,3 +50,37 @@ def test_sequence_loss_uses_valid_transitions_only():
     torch.testing.assert_close(idm.loss(changed_latents, changed_actions, valid), expected)
     torch.testing.assert_close(idm.loss(latents, actions), sq.mean())
     assert idm.loss(latents, actions, torch.zeros(2, 5, dtype=torch.bool)) == 0
+
+
+def test_multi_step_model_reads_how_far_ahead_its_target_is():
+    """First actions that depend on the path's length: a_t = s / k for z_{t+k} = z_t + k s. A one-step target
+    z_t + (z_{t+k} - z_t) / k = z_t + s does not tell k, so no model of it can beat Var(1/k) E[s^2] (the closed
+    form below); the multi-step model, told k, fits far below that."""
+    torch.manual_seed(0)
+    latent_dim, max_k = 4, 5
+
+    def draw(n):
+        z_t, s = torch.randn(n, latent_dim), torch.randn(n, latent_dim)
+        k = torch.randint(1, max_k + 1, (n,))
+        return z_t, z_t + k[:, None] * s, k, s / k[:, None]
+
+    inv_k = 1.0 / torch.arange(1, max_k + 1, dtype=torch.float32)
+    one_step_floor = inv_k.pow(2).mean() - inv_k.mean() ** 2  # Var(1/k) E[s^2], per action dimension
+    idm = InverseDynamics(latent_dim, latent_dim, hidden_dim=128, num_layers=2, max_offset=max_k)
+    opt = torch.optim.Adam(idm.parameters(), lr=3e-3)
+    for _ in range(600):
+        z_t, z_ahead, k, actions = draw(512)
+        loss = idm.squared_error(z_t, z_ahead, actions, k).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    z_t, z_ahead, k, actions = draw(2048)
+    assert idm.squared_error(z_t, z_ahead, actions, k).mean() < 0.1 * one_step_floor
+    # Omitted, the offset is 1: consecutive latents, as stage 1 trains it.
+    torch.testing.assert_close(idm(z_t, z_ahead), idm(z_t, z_ahead, torch.ones_like(k)))
+
+
+def test_one_step_model_refuses_an_offset():
+    idm = InverseDynamics(3, 2, hidden_dim=8, num_layers=1)
+    with pytest.raises(ValueError, match="idm_target=ahead"):
+        idm(torch.randn(4, 3), torch.randn(4, 3), torch.full((4,), 2))

@@ -119,6 +119,9 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"idm_lookahead": 36}, "idm_lookahead.*subgoal_interval"),
         ({"idm_target_offset": 0}, "idm_target_offset"),
         ({"idm_target_offset": 36}, "idm_target_offset.*subgoal_interval"),
+        ({"idm_target": "far"}, "idm_target"),
+        ({"idm_target": "ahead"}, "idm_lookahead > 1"),
+        ({"idm_target": "ahead", "idm_lookahead": 3, "idm_target_offset": 4}, ">= idm_target_offset"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -496,6 +499,41 @@ def test_idm_target_offset_reads_one_step_towards_the_latent_k_ahead(point_datas
         ahead = min(i + k - 1, h - 1)
         z = previous[:, i]
         torch.testing.assert_close(chunk[:, i], idm(z, z + (policy._segment[:, ahead] - z) / (ahead - i + 1)))
+
+
+def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dataset):
+    """idm_target="ahead": stage 2 refits the IDM on (z_t, z_{t+k}, k) pairs, and at inference
+    a_t = IDM(z_t, planned z_{t+k}, k), k shortened at the segment's end; also open loop (predict_action_chunk)."""
+    torch.manual_seed(0)
+    k = 3
+    policy, pre, _, _ = make_tiny(point_dataset, idm_target="ahead", idm_lookahead=k, idm_target_offset=k,
+                                  idm_lookahead_batch_size=40)
+    batches = training_batches(point_dataset, policy.config)
+    train_steps(policy, pre, batches, 3)  # stage 1: consecutive latents, offset 1
+    before = {n: p.clone() for n, p in policy.world_model.inverse_dynamics.named_parameters()}
+    logs = train_steps(policy, pre, batches, 3)
+    assert all(math.isfinite(terms["idm_lookahead_loss"]) for terms in logs)
+    assert any(not torch.equal(before[n], p) for n, p in policy.world_model.inverse_dynamics.named_parameters())
+    policy.eval()
+    policy.reset()
+    obs = pre(observation(point_dataset, batch_size=2))
+    idm, h = policy.world_model.inverse_dynamics, policy.config.subgoal_interval
+    for step in range(h):
+        action = policy.select_action(obs)
+        ahead = min(step + k - 1, h - 1)
+        offset = torch.full((2,), ahead - step + 1)
+        torch.testing.assert_close(action, idm(policy._latent, policy._segment[:, ahead], offset))
+        if offset[0] > 1:  # the offset is read: the same latent as a one-step target gives another action
+            assert not torch.allclose(action, idm(policy._latent, policy._segment[:, ahead]))
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "| Inverse dynamics reads at inference | the planned latent 3 steps ahead |" in card
+    assert "the latent and its number of steps (a multi-step IDM), up to 3 steps ahead" in card
+    chunk = policy.predict_action_chunk(obs)
+    previous = torch.cat([policy._latent[:, None], policy._segment[:, :-1]], dim=1)
+    for i in range(h):
+        ahead = min(i + k - 1, h - 1)
+        torch.testing.assert_close(chunk[:, i], idm(previous[:, i], policy._segment[:, ahead],
+                                                    torch.full((2,), ahead - i + 1)))
 
 
 @pytest.mark.parametrize("variant", ["hd", "hf", "fd"])

@@ -98,6 +98,9 @@ def test_lookahead_pairs_lie_on_the_line_to_a_later_latent_and_carry_the_recorde
     k = pairs["z_target"][:, 1] - t**2 - 2 * t
     torch.testing.assert_close(k, k.round())
     assert set(k.round().long().tolist()) == {1, 2, 3}
+    # For a multi-step IDM: the latent k steps ahead itself, and that k.
+    torch.testing.assert_close(pairs["offset"].float(), k.round())
+    torch.testing.assert_close(pairs["z_ahead"], data.latents[t + pairs["offset"]])
     everywhere = data.sample_lookahead_pairs(400, 1, successful_only=False, generator=torch.Generator().manual_seed(1))
     from_failed = ~data.success[torch.searchsorted(data.starts, everywhere["z_t"][:, 0].long(), right=True) - 1]
     assert from_failed.any() and not from_failed.all()
