@@ -131,6 +131,8 @@ METHODS = {m.name: m for m in [
            {"type": "act", "dim_model": 128, "n_heads": 4, "dim_feedforward": 512, "n_encoder_layers": 2,
             "chunk_size": 20, "n_action_steps": 20}),
     Method("bc_mlp", "BC (MLP, `bc_mlp`)", {"type": "bc_mlp"}),
+    # Not in a table by default: the inverse dynamics model that also reads how far ahead its target is.
+    hdflow_method("hdflow-multistep-idm", "HDFlow, multi-step IDM (`idm_target=ahead`)", idm_target="ahead"),
     hdflow_method("hdflow-no-projection", "w/o manifold projection", use_manifold_projection=False),
     hdflow_method("hdflow-no-ebm", "w/o manifold-aware EBM (nor projection)", use_manifold_projection=False,
                   use_ebm_guidance=False),
