@@ -54,7 +54,7 @@ def trace(policy, pre, post, env, seed: int, steps: int, every: int, segment_at:
     for step in range(1, steps + 1):
         action = post(policy.select_action(observation_batch(pre, obs, env.task_description)))[0].numpy()
         if step % every == 0 or step == 1:
-            aimed = policy._idm_inputs(policy._segment_step - 1)[1]  # the z_{t+1} the IDM just read
+            aimed = policy._idm_inputs(policy._segment_step - 1)[1]  # the target latent the IDM just read
             row = {"step": step, "hand": obs["agent_pos"][TCP].copy(), "part": obs["environment_state"][PART].copy(),
                    "state": obs["agent_pos"].copy(),
                    "believed": decode(policy._latent), "aimed": decode(aimed),
@@ -93,11 +93,14 @@ def main() -> None:
         print(f"--segment-at: steps {sorted(segment_at - {r['step'] for r in segments})} were not reached (the "
               "trace stops at --steps or where the episode ends)")
     has_subgoal = "subgoal" in rows[0]
+    config = policy.config
+    read = ("as z_{t+1}" if config.idm_target == "step" else
+            f"with its offset, the latent {config.idm_target_offset} steps ahead (multi-step IDM)")
     lines = [header(f"Closed-loop trace: {args.label or args.checkpoint}", machine_info(), command_line(), now()),
              f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, seed {args.seed}; inference "
              f"overrides: {', '.join(args.inference) or 'none'}\n",
              "- hand: the TCP's (x, z) in cm; first part: its (x, y) in cm; believed / aimed / segment end / subgoal: "
-             "decoded from the filtered latent, from the planned latent the IDM just read as z_{t+1}, from the "
+             f"decoded from the filtered latent, from the planned latent the IDM just read {read}, from the "
              "current segment's last latent and from the first subgoal; action: the commanded (x, z) step in the "
              "env's units (1 = 2 cm); hand yaw (deg) and gripper width (cm): observed / aimed\n\n",
              "| step | hand observed | believed | aimed | segment end |" + (" subgoal |" if has_subgoal else "")

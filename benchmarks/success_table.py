@@ -161,7 +161,10 @@ def resolve_methods(table: str, names: str | None, subgoal_counts: list[int]) ->
             chosen.append(METHODS[name])
         else:
             raise SystemExit(f"unknown method {name!r}; known: {sorted(METHODS)} or hdflow-K<number of subgoals>")
-    return chosen
+    unique: dict[str, Method] = {}  # one row per run: hdflow-K20 is hdflow
+    for method in chosen:
+        unique.setdefault(method.name, method)
+    return list(unique.values())
 
 
 def parse_cells(text: str) -> list[tuple[str, str]]:
@@ -213,6 +216,8 @@ def data_root(args: argparse.Namespace, task: str, level: str) -> Path:
 
 def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]) -> list[Run]:
     runs, extra = [], method_flags(args.method_flag)
+    if unknown := sorted(set(extra) - {m.name for m in methods}):
+        raise SystemExit(f"--method-flag names {unknown}, not among the methods run: {[m.name for m in methods]}")
     for task, level in cells:
         root = data_root(args, task, level)
         for method, seed in [(m, s) for m in methods for s in args.seeds]:

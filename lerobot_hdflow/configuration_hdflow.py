@@ -154,7 +154,8 @@ class HDFlowConfig(PreTrainedConfig):
     # (z_t, z_{t+1}) its targets are points on the straight line to the latent k steps ahead,
     # z_t + (z_{t+k} - z_t) / k with k ~ U{1..idm_lookahead}, labelled with the recorded a_t (pairs drawn from the
     # episodes `idm_episodes` names). The low level's planned z_{t+1} is never exactly a recorded next latent; an IDM
-    # fit on recorded pairs alone reads such targets badly (benchmarks/results/closed_loop_probe.md). 1: no refit,
+    # fit on recorded pairs alone reads such targets badly (benchmarks/results/closed_loop_probe.md); with
+    # idm_target="ahead" the targets are z_{t+k} itself and k. 1: no refit,
     # the paper's L_IDM in stage 1 only. At most subgoal_interval (each training start has that many steps after it).
     idm_lookahead: int = 1
     # Pairs per stage-2 step for that refit: the IDM is a small MLP, so a batch many times the planners' costs little,
@@ -312,7 +313,8 @@ class HDFlowConfig(PreTrainedConfig):
             raise ValueError(
                 f"`idm_target='ahead'` trains the IDM on latents up to `idm_lookahead` steps ahead in stage 2 and "
                 f"reads the one `idm_target_offset` steps ahead: it needs idm_lookahead > 1 and >= idm_target_offset, "
-                f"got {self.idm_lookahead} and {self.idm_target_offset} (e.g. --policy.idm_lookahead=20)."
+                f"got {self.idm_lookahead} and {self.idm_target_offset} "
+                f"(e.g. --policy.idm_lookahead={max(2, self.idm_target_offset)})."
             )
         if self.idm_target_offset > self.subgoal_interval:
             raise ValueError(

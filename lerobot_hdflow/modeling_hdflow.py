@@ -205,11 +205,15 @@ class HDFlowPolicy(PreTrainedPolicy):
             may_miss, expected = (PLANNER_EMA_PREFIX,), "a checkpoint of this policy"
         else:
             return super()._load_as_safetensor(model, model_file, map_location, strict)
-        missing, unexpected = model.load_state_dict(stored, strict=False)
-        missing = [k for k in missing if not k.startswith(may_miss)]
-        if missing or unexpected:
-            raise ValueError(f"{model_file} is not {expected}: missing {missing[:5]}, unexpected {unexpected[:5]}. "
-                             "Stage-1 settings (sizes, inputs) must match the checkpoint's.")
+        own = model.state_dict()
+        resized = [k for k, v in stored.items() if k in own and own[k].shape != v.shape]
+        if not resized:
+            missing, unexpected = model.load_state_dict(stored, strict=False)
+            missing = [k for k in missing if not k.startswith(may_miss)]
+        if resized or missing or unexpected:
+            found = f"other shapes {resized[:5]}" if resized else f"missing {missing[:5]}, unexpected {unexpected[:5]}"
+            raise ValueError(f"{model_file} is not {expected}: {found}. "
+                             "Stage-1 settings (sizes, inputs, idm_target) must match the checkpoint's.")
         return model
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -587,7 +591,8 @@ class HDFlowPolicy(PreTrainedPolicy):
         return {k: v.clone() if isinstance(v, Tensor) and v.is_inference() else v for k, v in batch.items()}
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One MPC step: filter, replan where needed, a_t = IDM(z_t, planned z_{t+1}) (B, action_dim)."""
+        """One MPC step: filter, replan where needed, a_t = IDM(z_t, planned z_{t+1}) (B, action_dim)
+        (IDM(z_t, planned z_{t+k}, k) with idm_target "ahead")."""
         with torch.inference_mode(False), torch.no_grad():
             self._start_step(self._outside_inference_mode(batch))
             replan = self._rows_to_replan()

@@ -58,6 +58,11 @@ def test_rows_name_their_variants_and_k_spans_the_same_plan():
     recipe = success_table.subgoal_method(20)
     assert recipe.name == "hdflow" and recipe.policy_flags(5000, 0.6, []) == \
         success_table.METHODS["hdflow"].policy_flags(5000, 0.6, [])
+    both = success_table.resolve_methods("subgoals", "hdflow,hdflow-K20,hdflow-K10", [])
+    assert [m.name for m in both] == ["hdflow", "hdflow-K10"]  # one row, one run folder
+    args = success_table.parse_args(["subgoals", "--method-flag", "hdflow-K20:ode_steps=8", "--out", "o"])
+    with pytest.raises(SystemExit, match=r"--method-flag names \['hdflow-K20'\].*'hdflow'"):
+        success_table.plan_runs(args, both, [("one_leg", "low")])  # not dropped silently
     baseline = success_table.METHODS["act"].policy_flags(100, 0.6, ["chunk_size=10"])
     assert baseline[0] == "--policy.type=act" and baseline[-1] == "--policy.chunk_size=10"
     with pytest.raises(SystemExit, match="unknown method"):

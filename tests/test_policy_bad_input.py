@@ -86,3 +86,13 @@ def test_only_short_failures_stop_the_energy_model_with_the_fix(dataset_factory)
 def test_planner_stage_from_scratch_asks_for_a_stage_one_checkpoint(point_dataset):
     with pytest.raises(ValueError, match=r"training_stage='planner'.*--policy\.path"):
         make_tiny(point_dataset, training_stage="planner")
+
+
+def test_planner_stage_on_a_world_model_with_another_idm_names_the_setting(point_dataset, tmp_path):
+    """Stage 2 with the multi-step IDM on a stage-1 checkpoint trained with the one-step one: the IDM's input
+    width differs, and the error says which weights and which setting, not torch's size mismatch."""
+    policy, _, _, _ = make_tiny(point_dataset)
+    policy.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=r"other shapes \['world_model\.inverse_dynamics\..*idm_target"):
+        make_tiny(point_dataset, training_stage="planner", pretrained_path=str(tmp_path), idm_target="ahead",
+                  idm_lookahead=3)

@@ -13,6 +13,7 @@ from lerobot.policies.factory import get_policy_class, make_policy, make_pre_pos
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_hdflow.configuration_hdflow import HDFlowConfig
+from lerobot_hdflow.inverse_dynamics import InverseDynamics
 from lerobot_hdflow.latent_dataset import LatentDataset
 from lerobot_hdflow.low_level_planner import retime_segment
 from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
@@ -501,7 +502,7 @@ def test_idm_target_offset_reads_one_step_towards_the_latent_k_ahead(point_datas
         torch.testing.assert_close(chunk[:, i], idm(z, z + (policy._segment[:, ahead] - z) / (ahead - i + 1)))
 
 
-def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dataset):
+def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dataset, monkeypatch):
     """idm_target="ahead": stage 2 refits the IDM on (z_t, z_{t+k}, k) pairs, and at inference
     a_t = IDM(z_t, planned z_{t+k}, k), k shortened at the segment's end; also open loop (predict_action_chunk)."""
     torch.manual_seed(0)
@@ -509,10 +510,26 @@ def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dat
     policy, pre, _, _ = make_tiny(point_dataset, idm_target="ahead", idm_lookahead=k, idm_target_offset=k,
                                   idm_lookahead_batch_size=40)
     batches = training_batches(point_dataset, policy.config)
-    train_steps(policy, pre, batches, 3)  # stage 1: consecutive latents, offset 1
+    train_steps(policy, pre, batches, 3)  # stage 1
     before = {n: p.clone() for n, p in policy.world_model.inverse_dynamics.named_parameters()}
+    sampled, read = [], []
+    original_pairs, original_error = LatentDataset.sample_lookahead_pairs, InverseDynamics.squared_error
+
+    def pairs_spy(self, *args, **kwargs):
+        sampled.append(original_pairs(self, *args, **kwargs))
+        return sampled[-1]
+
+    def error_spy(self, z_t, z_target, actions, offset=None):
+        read.append((z_target, offset))
+        return original_error(self, z_t, z_target, actions, offset)
+
+    monkeypatch.setattr(LatentDataset, "sample_lookahead_pairs", pairs_spy)
+    monkeypatch.setattr(InverseDynamics, "squared_error", error_spy)
     logs = train_steps(policy, pre, batches, 3)
     assert all(math.isfinite(terms["idm_lookahead_loss"]) for terms in logs)
+    assert len(read) == len(sampled) == 3  # the refit reads the latent k ahead itself and its k
+    for pairs, (z_target, offset) in zip(sampled, read, strict=True):
+        assert z_target is pairs["z_ahead"] and offset is pairs["offset"]
     assert any(not torch.equal(before[n], p) for n, p in policy.world_model.inverse_dynamics.named_parameters())
     policy.eval()
     policy.reset()
