@@ -183,7 +183,8 @@ def method_flags(specs: list[str]) -> dict[str, list[str]]:
         name, sep, flag = spec.partition(":")
         if not sep or "=" not in flag:
             raise SystemExit(f"--method-flag wants METHOD:NAME=VALUE, got {spec!r}")
-        flags.setdefault(name, []).append(flag)
+        # A run's flags are looked up by its method's name: hdflow-K20 (the recipe's K) is hdflow; a typo is an error.
+        flags.setdefault(resolve_methods("main", name, [])[0].name, []).append(flag)
     return flags
 
 
@@ -216,8 +217,6 @@ def data_root(args: argparse.Namespace, task: str, level: str) -> Path:
 
 def plan_runs(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]) -> list[Run]:
     runs, extra = [], method_flags(args.method_flag)
-    if unknown := sorted(set(extra) - {m.name for m in methods}):
-        raise SystemExit(f"--method-flag names {unknown}, not among the methods run: {[m.name for m in methods]}")
     for task, level in cells:
         root = data_root(args, task, level)
         for method, seed in [(m, s) for m in methods for s in args.seeds]:

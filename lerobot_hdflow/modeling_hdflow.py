@@ -205,8 +205,8 @@ class HDFlowPolicy(PreTrainedPolicy):
             may_miss, expected = (PLANNER_EMA_PREFIX,), "a checkpoint of this policy"
         else:
             return super()._load_as_safetensor(model, model_file, map_location, strict)
-        own = model.state_dict()
-        resized = [k for k, v in stored.items() if k in own and own[k].shape != v.shape]
+        own = model.state_dict()  # the world model's shapes are fixed by stage-1 settings (the planners' may vary)
+        resized = [k for k, v in stored.items() if k.startswith("world_model.") and k in own and own[k].shape != v.shape]
         if not resized:
             missing, unexpected = model.load_state_dict(stored, strict=False)
             missing = [k for k in missing if not k.startswith(may_miss)]

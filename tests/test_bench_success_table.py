@@ -61,8 +61,10 @@ def test_rows_name_their_variants_and_k_spans_the_same_plan():
     both = success_table.resolve_methods("subgoals", "hdflow,hdflow-K20,hdflow-K10", [])
     assert [m.name for m in both] == ["hdflow", "hdflow-K10"]  # one row, one run folder
     args = success_table.parse_args(["subgoals", "--method-flag", "hdflow-K20:ode_steps=8", "--out", "o"])
-    with pytest.raises(SystemExit, match=r"--method-flag names \['hdflow-K20'\].*'hdflow'"):
-        success_table.plan_runs(args, both, [("one_leg", "low")])  # not dropped silently
+    recipe_run, k10_run = success_table.plan_runs(args, both, [("one_leg", "low")])
+    assert "--policy.ode_steps=8" in recipe_run.train_cmd and "--policy.ode_steps=8" not in k10_run.train_cmd
+    with pytest.raises(SystemExit, match="unknown method 'hdflw'"):
+        success_table.method_flags(["hdflw:ode_steps=8"])  # a typo is not dropped silently
     baseline = success_table.METHODS["act"].policy_flags(100, 0.6, ["chunk_size=10"])
     assert baseline[0] == "--policy.type=act" and baseline[-1] == "--policy.chunk_size=10"
     with pytest.raises(SystemExit, match="unknown method"):
