@@ -30,7 +30,8 @@ def header(title: str, info: dict, command: str, date: str) -> str:
         f"- date: {date}\n"
         f"- machine: `{info['uname']}`; CPU {info['cpu']}, nproc {info['nproc']}; load average at start {load} "
         "(the machine is shared: a high load slows every number here)\n"
-        f"- code: {info['code']}; python {info['python']}, mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
+        f"- code: {info['code']}; python {info['python']}, torch {info['torch']}, lerobot {info['lerobot']}, "
+        f"mujoco {info['mujoco']}, MUJOCO_GL={info['MUJOCO_GL']}\n\n"
     )
 
 

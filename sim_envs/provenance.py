@@ -3,6 +3,7 @@
 import os
 import platform
 import subprocess
+from importlib import metadata
 from pathlib import Path
 
 
@@ -29,6 +30,13 @@ def code_version() -> str:
     return commit + ("+dirty" if dirty else "")
 
 
+def package_version(name: str) -> str:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
 def machine_info() -> dict:
     import mujoco
 
@@ -39,6 +47,9 @@ def machine_info() -> dict:
         "nproc": os.cpu_count(),
         "load_average": os.getloadavg(),
         "python": platform.python_version(),
+        # The same command gave other checkpoints in new venvs (success_table/subgoals.md): say what they held.
+        "torch": package_version("torch"),
+        "lerobot": package_version("lerobot"),
         "mujoco": mujoco.__version__,
         "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
     }

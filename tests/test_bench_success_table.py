@@ -71,6 +71,15 @@ def test_rows_name_their_variants_and_k_spans_the_same_plan():
         success_table.resolve_methods("main", "hdflow,nope", [])
 
 
+def test_result_headers_name_the_torch_and_lerobot_that_ran():
+    from importlib import metadata
+
+    from sim_bench_utils import header, machine_info
+
+    text = header("t", machine_info(), "cmd", "date")
+    assert f"torch {metadata.version('torch')}, lerobot {metadata.version('lerobot')}, mujoco " in text
+
+
 def test_table_has_intervals_episodes_and_phases_per_cell():
     methods = [success_table.METHODS["hdflow"], success_table.METHODS["bc_mlp"]]
     cells = [("one_leg", "low"), ("lamp", "low")]
