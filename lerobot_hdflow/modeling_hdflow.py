@@ -205,15 +205,15 @@ class HDFlowPolicy(PreTrainedPolicy):
             may_miss, expected = (PLANNER_EMA_PREFIX,), "a checkpoint of this policy"
         else:
             return super()._load_as_safetensor(model, model_file, map_location, strict)
+        fix = "Stage-1 settings (sizes, inputs, idm_target) must match the checkpoint's."
         own = model.state_dict()  # the world model's shapes are fixed by stage-1 settings (the planners' may vary)
         resized = [k for k, v in stored.items() if k.startswith("world_model.") and k in own and own[k].shape != v.shape]
-        if not resized:
-            missing, unexpected = model.load_state_dict(stored, strict=False)
-            missing = [k for k in missing if not k.startswith(may_miss)]
-        if resized or missing or unexpected:
-            found = f"other shapes {resized[:5]}" if resized else f"missing {missing[:5]}, unexpected {unexpected[:5]}"
-            raise ValueError(f"{model_file} is not {expected}: {found}. "
-                             "Stage-1 settings (sizes, inputs, idm_target) must match the checkpoint's.")
+        if resized:
+            raise ValueError(f"{model_file} is not {expected}: other shapes {resized[:5]}. {fix}")
+        missing, unexpected = model.load_state_dict(stored, strict=False)
+        missing = [k for k in missing if not k.startswith(may_miss)]
+        if missing or unexpected:
+            raise ValueError(f"{model_file} is not {expected}: missing {missing[:5]}, unexpected {unexpected[:5]}. {fix}")
         return model
 
     # ------------------------------------------------------------------ LeRobot contract
@@ -571,12 +571,12 @@ class HDFlowPolicy(PreTrainedPolicy):
         """The latent the IDM reads as its target for rows `steps` actions into their segment, and how many steps
         ahead it is where the IDM reads that (idm_target "ahead"; else None; see _idm_inputs)."""
         rows = torch.arange(self._segment.shape[0], device=self._segment.device)
-        if self.config.idm_target_offset == 1:
-            return self._segment[rows, steps], (torch.ones_like(steps) if self.config.idm_target == "ahead" else None)
         ahead = (steps + self.config.idm_target_offset - 1).clamp(max=self._segment.shape[1] - 1)
         offset = ahead - steps + 1
         if self.config.idm_target == "ahead":
             return self._segment[rows, ahead], offset
+        if self.config.idm_target_offset == 1:
+            return self._segment[rows, steps], None
         return z_now + (self._segment[rows, ahead] - z_now) / offset.to(z_now.dtype)[:, None], None
 
     def _start_step(self, batch: Mapping[str, Tensor]) -> None:
