@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import tiny_policy_flags
+from safetensors.torch import load_file
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -67,6 +68,18 @@ def test_train_both_stages_with_the_loss_going_down(two_stage_run):
 
     policy = HDFlowPolicy.from_pretrained(checkpoint(out))
     assert int(policy.training_step) == 40 and policy.config.goal_tasks and policy.projector.num_sequences > 1
+
+
+def test_the_same_command_trains_the_same_weights(point_dataset, two_stage_run, tmp_path):
+    """lerobot-train's --seed (its default here) fixes both stages bit for bit: a benchmark's training is
+    reproducible on one machine and install. Step 40's checkpoint, since a later test resumes that run."""
+    out = tmp_path / "again"
+    run_train(point_dataset, out, "--policy.type=hdflow", "--steps=40", "--save_freq=20",
+              "--policy.world_model_steps=20", "--policy.optimizer_lr=1e-3", *tiny_policy_flags())
+    first = load_file(checkpoint(two_stage_run[0], "000040") / "model.safetensors")
+    again = load_file(checkpoint(out) / "model.safetensors")
+    assert first.keys() == again.keys()
+    assert [key for key in first if not torch.equal(first[key], again[key])] == []
 
 
 def test_planner_stage_alone_from_policy_path(point_dataset, two_stage_run, tmp_path):
