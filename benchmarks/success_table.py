@@ -467,8 +467,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     counts = [int(k) for k in args.subgoal_counts.split(",")]
     methods = resolve_methods(args.table, args.methods, counts)
     cells = parse_cells(args.cells) if args.cells else parse_cells(",".join(TABLES[args.table][1]))
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    os.environ.setdefault("MUJOCO_GL", "egl")  # here too, so the header names the setting the runs get
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     started = now(), machine_info()  # the code and the load the runs start with
     for task, level in [] if args.finished_only else cells:
         root = data_root(args, task, level)

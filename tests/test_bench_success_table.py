@@ -154,7 +154,7 @@ def test_a_run_is_reused_only_when_its_command_is_the_same(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
+def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     """Recording, lerobot-train and lerobot-eval of a method pair, the files each table writes, and a planner
     table that reuses the main table's HDFlow run."""
     common = ["--cells", "one_leg:low", "--steps", "4", "--batch-size", "4", "--episodes", "2", "--episode-length",
@@ -178,12 +178,15 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # The table so far of a larger grid: ACT and training seed 1 have not run, and --finished-only runs neither.
+    # Its header names the MUJOCO_GL the runs get (egl) when the caller's shell sets none.
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
     so_far = success_table.main(["main", "--methods", "hdflow,act,bc_mlp", "--seeds", "0,1", "--finished-only",
                                  "--trace-steps", "12", *common])
     assert [(r["method"], r["seed"], r["train_s"], r["eval_s"]) for r in so_far] == [("hdflow", 0, 0, 0),
                                                                                       ("bc_mlp", 0, 0, 0)]
     section = (results / "main.md").read_text().split("# Success table")[-1]
     assert f"| {METHOD_LABELS['act']} | not run |" in section and "training seeds 0, 1" in section
+    assert "MUJOCO_GL=egl" in section
     for row in so_far:  # a cell shows which seeds its count comes from, though only one has finished
         assert f"({row['successes']}/2; seed 0: {row['successes']}/2) |" in section
     assert not (tmp_path / "out" / "runs" / "one_leg_low" / "act_steps4_bs4_seed0").exists()
