@@ -43,13 +43,15 @@ def checkpoint(output_dir: Path, step: str = "last") -> Path:
     return output_dir / "checkpoints" / step / "pretrained_model"
 
 
+TWO_STAGE_FLAGS = ("--policy.type=hdflow", "--steps=40", "--save_freq=20", "--policy.world_model_steps=20",
+                   "--policy.optimizer_lr=1e-3", *tiny_policy_flags())
+
+
 @pytest.fixture(scope="module")
 def two_stage_run(point_dataset, tmp_path_factory):
     """One run through both stages (Algorithm 1), checkpointed at the stage switch and at the end."""
     out = tmp_path_factory.mktemp("cli") / "both"
-    output = run_train(point_dataset, out, "--policy.type=hdflow", "--steps=40", "--save_freq=20",
-                       "--policy.world_model_steps=20", "--policy.optimizer_lr=1e-3", *tiny_policy_flags())
-    return out, output
+    return out, run_train(point_dataset, out, *TWO_STAGE_FLAGS)
 
 
 def test_train_both_stages_with_the_loss_going_down(two_stage_run):
@@ -74,8 +76,7 @@ def test_the_same_command_trains_the_same_weights(point_dataset, two_stage_run, 
     """lerobot-train's --seed (its default here) fixes both stages bit for bit: a benchmark's training is
     reproducible on one machine and install. Step 40's checkpoint, since a later test resumes that run."""
     out = tmp_path / "again"
-    run_train(point_dataset, out, "--policy.type=hdflow", "--steps=40", "--save_freq=20",
-              "--policy.world_model_steps=20", "--policy.optimizer_lr=1e-3", *tiny_policy_flags())
+    run_train(point_dataset, out, *TWO_STAGE_FLAGS)
     first = load_file(checkpoint(two_stage_run[0], "000040") / "model.safetensors")
     again = load_file(checkpoint(out) / "model.safetensors")
     assert first.keys() == again.keys()
