@@ -270,16 +270,22 @@ def shown(cmd: list[str]) -> str:
     return shlex.join([Path(cmd[0]).name, *cmd[1:]])
 
 
+def progress(message: str) -> None:
+    """One timestamped line, written whole: parallel runs' lines must not interleave mid-line."""
+    sys.stdout.write(f"[{now()}] {message}\n")
+    sys.stdout.flush()
+
+
 def execute(run: Run, env: dict) -> dict:
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: training", flush=True)
+    progress(f"{run.task}/{run.level} {run.method.name} seed {run.seed}: training")
     train_s = run_logged(run.train_cmd, run.checkpoint, run.train_dir, run.train_dir.parent / "train.log", env)
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: evaluating", flush=True)
+    progress(f"{run.task}/{run.level} {run.method.name} seed {run.seed}: evaluating")
     eval_s = run_logged(run.eval_cmd, run.info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log",
                         env)
     info = json.loads(run.info_path.read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
     phases = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
-    print(f"[{now()}] {run.task}/{run.level} {run.method.name} seed {run.seed}: {sum(successes)} of {len(successes)} solved", flush=True)
+    progress(f"{run.task}/{run.level} {run.method.name} seed {run.seed}: {sum(successes)} of {len(successes)} solved")
     return {"method": run.method.name, "label": run.method.label, "task": run.task, "level": run.level,
             "seed": run.seed, "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
             "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": info["overall"]["eval_s"] / len(successes),
@@ -474,7 +480,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         root = data_root(args, task, level)
         if not dataset_is_complete(root, task, level, args.record_seed, args.max_episode_steps,
                                    fix="pass --record-seed (and --max-episode-steps) as recorded, or another --data-dir"):
-            print(f"[{now()}] recording {root}", flush=True)
+            progress(f"recording {root}")
             cmd = record_command(task, level, args.successes, args.failures, args.perturbation, root,
                                  f"local/{task}_{level}_bench", args.record_seed, args.parallel, args.max_episode_steps)
             if subprocess.run(cmd, env=env).returncode != 0:
