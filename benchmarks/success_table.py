@@ -11,8 +11,10 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
 - ``<table>/<task>_<level>/<method>_seed<n>.json``: each evaluation's raw eval_info.json, n its training seed
   (with several ``--seeds`` each method is trained and evaluated once per seed, and a cell pools the seeds'
   episodes and lists each seed's count, the spread the pooled interval does not show);
-- PNG plots: ``<table>_success.png`` (bars with intervals); ``planner_latency_vs_success.png`` (planner table);
-  ``main_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
+- PNG plots, named after the table and the section's cells (``<cells>`` e.g. ``one_leg_low_lamp_low``), so that a
+  section on other cells never replaces the figures an earlier section shows: ``<table>_<cells>_success.png``
+  (bars with intervals); ``planner_<cells>_latency_vs_success.png`` (planner table);
+  ``main_<cells>_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
   planned_subgoals.py).
 
 Tables (methods and default cells; ``--methods`` and ``--cells`` choose others):
@@ -405,6 +407,11 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
     return text
 
 
+def figure_path(results_dir: Path, table: str, cells: list[tuple[str, str]], kind: str) -> Path:
+    """A section's figure: named after its table and cells, so that one on other cells keeps an earlier one's."""
+    return results_dir / f"{table}_{'_'.join(f'{task}_{level}' for task, level in cells)}_{kind}.png"
+
+
 def replace_readme_block(readme: Path, table: str, section: str, folder: str) -> None:
     """Put `section` (its images in `folder`, next to `readme`) between this table's markers in the results README
     (appended when it has none yet)."""
@@ -502,7 +509,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         shutil.copyfile(row["eval_info"], raw)
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run
     latency_ms = timing_load = None
-    plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_success.png")]
+    plots = [figures.success_bars(rows, methods, cells, figure_path(out, args.table, cells, "success"))]
     if args.table == "planner":
         timing_load = os.getloadavg()[0]
         first = {}  # each method's first finished cell: its checkpoint, timed on that cell's env
@@ -511,11 +518,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         latency_ms = {m.name: figures.planning_ms(Path(r["checkpoint"]), r["task"], r["level"], args.eval_seed,
                                                 args.latency_repeats)
                       for m in methods if m.hdflow and (r := first.get(m.name))}
-        plots.append(figures.latency_vs_success(rows, methods, latency_ms, out / "planner_latency_vs_success.png"))
+        latency_plot = figure_path(out, args.table, cells, "latency_vs_success")
+        plots.append(figures.latency_vs_success(rows, methods, latency_ms, latency_plot))
     if args.table == "main" and "hdflow" in {r["method"] for r in rows}:
         first = next(r for r in rows if r["method"] == "hdflow")
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
-                                              args.trace_steps, out / "main_planned_subgoals.png"))
+                                              args.trace_steps, figure_path(out, args.table, cells, "planned_subgoals")))
     section = format_section(args, run_rows, methods, cells, started, latency_ms, plots, timing_load)
     append_result(out / f"{args.table}.md", section)
     replace_readme_block(out.parent / "README.md", args.table, section, out.name)

@@ -139,6 +139,14 @@ def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
     assert "](success_table/main_success.png)" in readme.read_text()
 
 
+def test_figures_are_named_after_their_cells_so_a_section_on_other_cells_keeps_its_own():
+    results = Path("results")
+    low = success_table.figure_path(results, "main", [("one_leg", "low"), ("lamp", "low")], "success")
+    assert low == results / "main_one_leg_low_lamp_low_success.png"
+    assert success_table.figure_path(results, "main", [("one_leg", "med")], "success") != low
+    assert success_table.figure_path(results, "main", [("one_leg", "low"), ("lamp", "low")], "success") == low
+
+
 def test_a_run_is_reused_only_when_its_command_is_the_same(tmp_path):
     folder, log = tmp_path / "train", tmp_path / "train.log"
     cmd = [sys.executable, "-c", f"import pathlib; pathlib.Path({str(folder)!r}).mkdir(); "
@@ -174,7 +182,7 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     table = (results / "main.md").read_text()
     for row in rows:
         assert re.search(rf"\| {re.escape(METHOD_LABELS[row['method']])} \| \d+ \[\d+, \d+\] \({row['successes']}/2\) \|", table)
-    for png in ("main_success.png", "main_planned_subgoals.png"):
+    for png in ("main_one_leg_low_success.png", "main_one_leg_low_planned_subgoals.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # The table so far of a larger grid: ACT and training seed 1 have not run, and --finished-only runs neither.
@@ -199,7 +207,7 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     line = next(x for x in section.splitlines() if x.startswith("| FD: flat diffusion | "))
     assert float(line.split("|")[3]) > 0  # ms per planning step
     assert re.search(r"load average just before was \d+\.\d on \d+ cores", section)
-    assert (results / "planner_latency_vs_success.png").is_file()
+    assert (results / "planner_one_leg_low_latency_vs_success.png").is_file()
     readme = (results.parent / "README.md").read_text()
     assert "<!-- success_table:main -->" in readme and "<!-- success_table:planner -->" in readme
-    assert "](success_table/planner_latency_vs_success.png)" in readme
+    assert "](success_table/planner_one_leg_low_latency_vs_success.png)" in readme
