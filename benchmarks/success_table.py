@@ -11,11 +11,11 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
 - ``<table>/<task>_<level>/<method>_seed<n>.json``: each evaluation's raw eval_info.json, n its training seed
   (with several ``--seeds`` each method is trained and evaluated once per seed, and a cell pools the seeds'
   episodes and lists each seed's count, the spread the pooled interval does not show);
-- PNG plots, named after the table and the section's cells (``<cells>`` e.g. ``one_leg_low_lamp_low``), so that a
-  section on other cells never replaces the figures an earlier section shows: ``<table>_<cells>_success.png``
-  (bars with intervals); ``planner_<cells>_latency_vs_success.png`` (planner table);
-  ``main_<cells>_planned_subgoals.png`` (main table: one episode's planned subgoals against the path taken, see
-  planned_subgoals.py).
+- PNG plots, named after the table, the section's cells and its date (``<cells>_<date>`` e.g.
+  ``one_leg_low_lamp_low_20261222T093044``), so that a later section never replaces the figures an earlier one
+  shows: ``<table>_<cells>_<date>_success.png`` (bars with intervals); ``planner_<cells>_<date>_latency_vs_success.png``
+  (planner table); ``main_<cells>_<date>_planned_subgoals.png`` (main table: one episode's planned subgoals against
+  the path taken, see planned_subgoals.py).
 
 Tables (methods and default cells; ``--methods`` and ``--cells`` choose others):
 
@@ -47,6 +47,7 @@ a grid that takes days, or one still running.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
@@ -407,9 +408,11 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
     return text
 
 
-def figure_path(results_dir: Path, table: str, cells: list[tuple[str, str]], kind: str) -> Path:
-    """A section's figure: named after its table and cells, so that one on other cells keeps an earlier one's."""
-    return results_dir / f"{table}_{'_'.join(f'{task}_{level}' for task, level in cells)}_{kind}.png"
+def figure_path(results_dir: Path, table: str, cells: list[tuple[str, str]], date: str, kind: str) -> Path:
+    """A section's figure, named after its table, cells and date (ISO, as in its header), so that no later section
+    replaces the figures an earlier one shows."""
+    stamp = datetime.datetime.fromisoformat(date).astimezone(datetime.UTC).strftime("%Y%m%dT%H%M%S")
+    return results_dir / f"{table}_{'_'.join(f'{task}_{level}' for task, level in cells)}_{stamp}_{kind}.png"
 
 
 def replace_readme_block(readme: Path, table: str, section: str, folder: str) -> None:
@@ -509,7 +512,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         shutil.copyfile(row["eval_info"], raw)
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run
     latency_ms = timing_load = None
-    plots = [figures.success_bars(rows, methods, cells, figure_path(out, args.table, cells, "success"))]
+
+    def figure(kind: str) -> Path:
+        return figure_path(out, args.table, cells, started[0], kind)
+
+    plots = [figures.success_bars(rows, methods, cells, figure("success"))]
     if args.table == "planner":
         timing_load = os.getloadavg()[0]
         first = {}  # each method's first finished cell: its checkpoint, timed on that cell's env
@@ -518,12 +525,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         latency_ms = {m.name: figures.planning_ms(Path(r["checkpoint"]), r["task"], r["level"], args.eval_seed,
                                                 args.latency_repeats)
                       for m in methods if m.hdflow and (r := first.get(m.name))}
-        latency_plot = figure_path(out, args.table, cells, "latency_vs_success")
-        plots.append(figures.latency_vs_success(rows, methods, latency_ms, latency_plot))
+        plots.append(figures.latency_vs_success(rows, methods, latency_ms, figure("latency_vs_success")))
     if args.table == "main" and "hdflow" in {r["method"] for r in rows}:
         first = next(r for r in rows if r["method"] == "hdflow")
         plots.append(figures.planned_subgoals(Path(first["checkpoint"]), first["task"], first["level"], args.eval_seed,
-                                              args.trace_steps, figure_path(out, args.table, cells, "planned_subgoals")))
+                                              args.trace_steps, figure("planned_subgoals")))
     section = format_section(args, run_rows, methods, cells, started, latency_ms, plots, timing_load)
     append_result(out / f"{args.table}.md", section)
     replace_readme_block(out.parent / "README.md", args.table, section, out.name)

@@ -139,12 +139,15 @@ def test_readme_block_is_replaced_and_the_rest_kept(tmp_path):
     assert "](success_table/main_success.png)" in readme.read_text()
 
 
-def test_figures_are_named_after_their_cells_so_a_section_on_other_cells_keeps_its_own():
-    results = Path("results")
-    low = success_table.figure_path(results, "main", [("one_leg", "low"), ("lamp", "low")], "success")
-    assert low == results / "main_one_leg_low_lamp_low_success.png"
-    assert success_table.figure_path(results, "main", [("one_leg", "med")], "success") != low
-    assert success_table.figure_path(results, "main", [("one_leg", "low"), ("lamp", "low")], "success") == low
+def test_figures_are_named_after_their_cells_and_date_so_a_later_section_keeps_an_earlier_ones():
+    results, cells = Path("results"), [("one_leg", "low"), ("lamp", "low")]
+    first = success_table.figure_path(results, "main", cells, "2026-12-22T09:30:44+00:00", "success")
+    assert first == results / "main_one_leg_low_lamp_low_20261222T093044_success.png"
+    assert success_table.figure_path(results, "main", cells, "2026-12-22T09:30:45+00:00", "success") != first
+    assert success_table.figure_path(results, "main", [("one_leg", "med")], "2026-12-22T09:30:44+00:00",
+                                     "success") != first
+    # The stamp is the header's UTC date whatever offset the date carries.
+    assert success_table.figure_path(results, "main", cells, "2026-12-22T10:30:44+01:00", "success") == first
 
 
 def test_a_run_is_reused_only_when_its_command_is_the_same(tmp_path):
@@ -158,6 +161,11 @@ def test_a_run_is_reused_only_when_its_command_is_the_same(tmp_path):
     (folder / "done").unlink()
     with pytest.raises(SystemExit, match="incomplete"):
         success_table.run_logged(cmd, folder / "done", folder, log, {})
+
+
+def section_figures(section: str) -> list[str]:
+    """The PNG files a results section shows, in order."""
+    return re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", section)
 
 
 @pytest.mark.slow
@@ -182,8 +190,11 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     table = (results / "main.md").read_text()
     for row in rows:
         assert re.search(rf"\| {re.escape(METHOD_LABELS[row['method']])} \| \d+ \[\d+, \d+\] \({row['successes']}/2\) \|", table)
-    for png in ("main_one_leg_low_success.png", "main_one_leg_low_planned_subgoals.png"):
-        assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    stamp = re.search(r"- date: (\S+)", table).group(1).replace("-", "").replace(":", "")[:15]
+    first_figures = section_figures(table)
+    assert first_figures == [f"main_one_leg_low_{stamp}_success.png", f"main_one_leg_low_{stamp}_planned_subgoals.png"]
+    first_bytes = [(results / png).read_bytes() for png in first_figures]
+    assert all(b[:8] == b"\x89PNG\r\n\x1a\n" for b in first_bytes)
 
     # The table so far of a larger grid: ACT and training seed 1 have not run, and --finished-only runs neither.
     # Its header names the MUJOCO_GL the runs get (egl) when the caller's shell sets none.
@@ -197,6 +208,9 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     assert "MUJOCO_GL=egl" in section
     for row in so_far:  # a cell shows which seeds its count comes from, though only one has finished
         assert f"({row['successes']}/2; seed 0: {row['successes']}/2) |" in section
+    # The new section on the same cell draws its own figures; the first section's stay as they were.
+    assert not set(section_figures(section)) & set(first_figures)
+    assert [(results / png).read_bytes() for png in first_figures] == first_bytes
     assert not (tmp_path / "out" / "runs" / "one_leg_low" / "act_steps4_bs4_seed0").exists()
     assert not (tmp_path / "out" / "runs" / "one_leg_low" / "hdflow_steps4_bs4_seed1").exists()
 
@@ -207,7 +221,8 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     line = next(x for x in section.splitlines() if x.startswith("| FD: flat diffusion | "))
     assert float(line.split("|")[3]) > 0  # ms per planning step
     assert re.search(r"load average just before was \d+\.\d on \d+ cores", section)
-    assert (results / "planner_one_leg_low_latency_vs_success.png").is_file()
+    latency_plot = next(png for png in section_figures(section) if png.endswith("_latency_vs_success.png"))
+    assert latency_plot.startswith("planner_one_leg_low_") and (results / latency_plot).is_file()
     readme = (results.parent / "README.md").read_text()
     assert "<!-- success_table:main -->" in readme and "<!-- success_table:planner -->" in readme
-    assert "](success_table/planner_one_leg_low_latency_vs_success.png)" in readme
+    assert f"](success_table/{latency_plot})" in readme
