@@ -53,9 +53,10 @@ def run_setting(args: argparse.Namespace, index: int, setting: str) -> dict:
             "success": info["overall"]["pc_success"], "phases": phases}
 
 
-def format_section(args: argparse.Namespace, rows: list[dict], started: str) -> str:
+def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[str, dict]) -> str:
+    """`started`: the date and the machine / code info (machine_info) read when the evaluations began."""
     title = f"Inference sweep{': ' + args.label if args.label else ''}"
-    text = header(title, machine_info(), command_line(), started)
+    text = header(title, started[1], command_line(), started[0])
     text += (f"- checkpoint: `{args.checkpoint}`; {args.task} / {args.randomness}, {args.episodes} episodes per "
              f"setting, lerobot-eval seed {args.seed} (the same env seeds for every setting), batch {args.batch_size}, "
              f"{args.parallel} setting(s) at a time\n\n")
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.out.exists():
         raise SystemExit(f"{args.out} exists: pass a fresh --out (earlier evals are never overwritten).")
     args.out.mkdir(parents=True)
-    started = now()
+    started = now(), machine_info()  # the code and the load the evaluations start with, not those at the end
     with ThreadPoolExecutor(args.parallel) as pool:
         rows = list(pool.map(lambda item: run_setting(args, *item), enumerate(args.setting)))
     append_result(args.results, format_section(args, rows, started))
