@@ -6,8 +6,10 @@ the same step budget, batch size and seeds, evaluates every checkpoint through `
 and number of episodes, and writes to ``--results-dir`` (default benchmarks/results/success_table/):
 
 - ``<table>.md``: the table in the paper's layout (methods x task/level: success % with its 95% Wilson interval and
-  the episodes solved), phases completed per episode, the budgets, every command, machine and date (appended:
-  earlier sections stay); the same section replaces this table's block in benchmarks/results/README.md;
+  the episodes solved), phases completed per episode, where Diffusion Policy or ACT ran beside HDFlow rows each
+  HDFlow row's success points above them with the difference's 95% interval (the target's measure), the budgets,
+  every command, machine and date (appended: earlier sections stay); the same section replaces this table's block
+  in benchmarks/results/README.md;
 - ``<table>/<task>_<level>/<method>_seed<n>.json``: each evaluation's raw eval_info.json, n its training seed
   (with several ``--seeds`` each method is trained and evaluated once per seed, and a cell pools the seeds'
   episodes and lists each seed's count, the spread the pooled interval does not show);
@@ -77,6 +79,7 @@ from lerobot_hdflow.demo import (  # noqa: E402
 
 Z_95 = 1.959963984540054  # the standard normal's 97.5% quantile
 NOT_RUN = "not run"
+TARGET_BASELINES = ("diffusion", "act")  # the issue's target: HDFlow at least 20 points above each
 
 
 def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
@@ -88,6 +91,16 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def difference_interval(successes: int, n: int, other_successes: int, other_n: int,
+                        z: float = Z_95) -> tuple[float, float, float]:
+    """p - p_other and its interval by Newcombe's hybrid score method (1998, method 10): each side's distance to
+    its Wilson bound, combined in quadrature. Unlike p_other +- its own interval it stays inside [-1, 1] and keeps
+    the coverage near 95% at 0 or 20 of 20, where the normal approximation fails."""
+    p, q = successes / n, other_successes / other_n
+    (low, high), (other_low, other_high) = wilson_interval(successes, n, z), wilson_interval(other_successes, other_n, z)
+    return (p - q, p - q - math.hypot(p - low, other_high - q), p - q + math.hypot(high - p, q - other_low))
 
 
 @dataclass(frozen=True)
@@ -375,6 +388,33 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
     return text + "\n"
 
 
+def format_target(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]]) -> str:
+    """Each HDFlow row's success points above Diffusion Policy and ACT (issue 6's target: at least 20 above both),
+    with the difference's 95% interval; "" when no cell has both an HDFlow row and one of them."""
+    by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
+    ours = [m for m in methods if m.hdflow]
+    baselines = [m for m in methods if m.name in TARGET_BASELINES]
+    if not any((m.name, *c) in by_key and (b.name, *c) in by_key for m in ours for b in baselines for c in cells):
+        return ""
+
+    def cell(m: Method, c: tuple[str, str]) -> str:
+        row = by_key.get((m.name, *c))
+        parts = []
+        for b in baselines:
+            other = by_key.get((b.name, *c))
+            if row is not None and other is not None:
+                diff, low, high = difference_interval(row["successes"], row["episodes"], other["successes"],
+                                                      other["episodes"])
+                parts.append(f"{b.label.split(' (')[0]} {100 * diff:+.0f} [{100 * low:+.0f}, {100 * high:+.0f}]")
+        return "; ".join(parts) or NOT_RUN
+
+    text = ("Success points above the baselines of the target (HDFlow at least 20 above Diffusion Policy and above "
+            "ACT), with the difference's 95% interval (Newcombe's score method; pooled rows count every training "
+            "seed's episodes as independent, so their interval is too narrow):\n\n")
+    text += "| method | " + " | ".join(cell_name(*c) for c in cells) + " |\n" + "| --- " * (1 + len(cells)) + "|\n"
+    return text + "".join(f"| {m.label} | " + " | ".join(cell(m, c) for c in cells) + " |\n" for m in ours) + "\n"
+
+
 def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
                    started: tuple[str, dict], latency_ms: dict[str, float] | None, plots: list[Path],
                    timing_load: float | None = None) -> str:
@@ -399,7 +439,9 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
                  f"{os.cpu_count()} cores (it lags: runs that just finished count in it; anything else running slows "
                  "the timing); eval s per episode: lerobot-eval's wall time per episode (with the other runs in "
                  "parallel).\n\n")
-    text += format_tables(pool_seeds(rows), methods, cells, latency_ms, by_seed=len(args.seeds) > 1)
+    pooled = pool_seeds(rows)
+    text += format_tables(pooled, methods, cells, latency_ms, by_seed=len(args.seeds) > 1)
+    text += format_target(pooled, methods, cells)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + ("\n" if plots else "")
     text += (f"Runs ({args.parallel} at a time; seconds of training and evaluation, 0 when reused) and their commands:\n\n"
              + "".join(f"- {r['label']}, {r['task']} {r['level']}, seed {r['seed']}: {r['train_s']:.0f} s + "

@@ -32,6 +32,41 @@ def test_wilson_interval_matches_its_closed_forms():
         success_table.wilson_interval(3, 2)
 
 
+def test_difference_interval_matches_newcombes_worked_examples():
+    # Newcombe (1998), "Interval estimation for the difference between independent proportions", method 10.
+    for (s1, n1, s2, n2), expected in [((56, 70, 48, 80), (0.2, 0.0524, 0.3339)), ((9, 10, 3, 10), (0.6, 0.1705, 0.8090)),
+                                       ((5, 56, 0, 29), (0.0893, -0.0381, 0.1926)),
+                                       ((0, 10, 0, 20), (0.0, -0.1611, 0.2775))]:
+        assert success_table.difference_interval(s1, n1, s2, n2) == pytest.approx(expected, abs=1e-4)
+    diff, low, high = success_table.difference_interval(20, 20, 0, 20)
+    assert diff == 1 and -1 <= low < 1 and high == pytest.approx(1.0)
+    diff, low, high = success_table.difference_interval(7, 20, 3, 20)
+    assert success_table.difference_interval(3, 20, 7, 20) == pytest.approx((-diff, -high, -low))  # sides swapped
+
+
+def test_target_table_gives_each_hdflow_row_its_points_above_diffusion_policy_and_act():
+    methods = [success_table.METHODS[name] for name in ("hdflow", "hd", "diffusion", "act", "bc_mlp")]
+    cells = [("one_leg", "med"), ("lamp", "low")]
+    rows = [{"method": m, "task": "one_leg", "level": "med", "successes": s, "episodes": n}
+            for m, s, n in [("hdflow", 5, 40), ("hd", 10, 20), ("diffusion", 0, 20), ("bc_mlp", 0, 20)]]
+    rows.append({"method": "hdflow", "task": "lamp", "level": "low", "successes": 0, "episodes": 20})
+    text = success_table.format_target(rows, methods, cells)
+    assert "| method | one_leg med | lamp low |" in text
+    assert "| HDFlow (ours) | Diffusion Policy +12 [-5, +26] | not run |" in text
+    assert "| HD: hierarchical diffusion | Diffusion Policy +50 [+24, +70] | not run |" in text
+    assert "BC" not in text.split("|", 1)[1] and "Diffusion Policy (" not in text  # baselines are columns' words only
+    rows.append({"method": "act", "task": "one_leg", "level": "med", "successes": 1, "episodes": 20})
+    assert "| HDFlow (ours) | Diffusion Policy +12 [-5, +26]; ACT +8 [" in success_table.format_target(rows, methods, cells)
+    assert success_table.format_target(rows[:1] + rows[3:4], methods, cells) == ""  # no baseline of the target ran
+    from sim_bench_utils import machine_info
+
+    runs = [{**r, "label": METHOD_LABELS[r["method"]], "seed": 0, "phases": 1.0, "eval_s_per_episode": 1.0,
+             "train_s": 0, "eval_s": 0, "train_command": "t", "eval_command": "e"} for r in rows]
+    section = success_table.format_section(success_table.parse_args(["main"]), runs, methods, cells,
+                                           ("date", machine_info()), None, [])
+    assert section.index("Phases completed") < section.index("Success points above") < section.index("Runs (")
+
+
 def config_of(method: success_table.Method) -> HDFlowConfig:
     """The HDFlowConfig that a method's lerobot-train flags build, parsed as lerobot-train parses them (draccus)."""
     flags = [f"--{f.removeprefix('--policy.')}" for f in method.policy_flags(5000, 0.6, []) if f != "--policy.type=hdflow"]
