@@ -96,8 +96,8 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
 def difference_interval(successes: int, n: int, other_successes: int, other_n: int,
                         z: float = Z_95) -> tuple[float, float, float]:
     """p - p_other and its interval by Newcombe's hybrid score method (1998, method 10): each side's distance to
-    its Wilson bound, combined in quadrature. Unlike p_other +- its own interval it stays inside [-1, 1] and keeps
-    the coverage near 95% at 0 or 20 of 20, where the normal approximation fails."""
+    its Wilson bound, combined in quadrature. Unlike the Wald interval (p - q +- z * its standard error) it stays
+    inside [-1, 1] and keeps its width at 0 or 20 of 20, where the Wald interval shrinks to a point."""
     p, q = successes / n, other_successes / other_n
     (low, high), (other_low, other_high) = wilson_interval(successes, n, z), wilson_interval(other_successes, other_n, z)
     return (p - q, p - q - math.hypot(p - low, other_high - q), p - q + math.hypot(high - p, q - other_low))
