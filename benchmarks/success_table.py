@@ -355,6 +355,11 @@ def phases_text(row: dict, by_seed: bool = False) -> str:
     return text
 
 
+def table_head(columns: list[str]) -> str:
+    """A markdown table's header and rule: a "method" column, then `columns`."""
+    return "| method | " + " | ".join(columns) + " |\n" + "| --- " * (1 + len(columns)) + "|\n"
+
+
 def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
                   latency_ms: dict[str, float] | None = None, by_seed: bool = False) -> str:
     """The success table (methods x cells), then phases completed per episode; planner table: + ms per step.
@@ -368,7 +373,7 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
         row = by_key.get((m.name, *c))
         return NOT_RUN if row is None else show(row)
 
-    text = "| method | " + " | ".join(names + extra) + " |\n" + "| --- " * (1 + len(names) + len(extra)) + "|\n"
+    text = table_head(names + extra)
     for m in methods:
         cols = [cell(m, c, lambda r: success_text(r, by_seed)) for c in cells]
         if latency_ms is not None:
@@ -382,7 +387,7 @@ def format_tables(rows: list[dict], methods: list[Method], cells: list[tuple[str
                  "env seeds, so the pooled interval (which takes the episodes as independent) is narrower than what "
                  "another set of env seeds or training seeds would give: the seeds' counts show their spread.")
     text += "\n\nPhases completed per episode (the env rewards each completed assembly phase with 1):\n\n"
-    text += "| method | " + " | ".join(names) + " |\n" + "| --- " * (1 + len(names)) + "|\n"
+    text += table_head(names)
     for m in methods:
         text += f"| {m.label} | " + " | ".join(cell(m, c, lambda r: phases_text(r, by_seed)) for c in cells) + " |\n"
     return text + "\n"
@@ -394,8 +399,6 @@ def format_target(rows: list[dict], methods: list[Method], cells: list[tuple[str
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     ours = [m for m in methods if m.hdflow]
     baselines = [m for m in methods if m.name in TARGET_BASELINES]
-    if not any((m.name, *c) in by_key and (b.name, *c) in by_key for m in ours for b in baselines for c in cells):
-        return ""
 
     def cell(m: Method, c: tuple[str, str]) -> str:
         row = by_key.get((m.name, *c))
@@ -408,11 +411,14 @@ def format_target(rows: list[dict], methods: list[Method], cells: list[tuple[str
                 parts.append(f"{b.label.split(' (')[0]} {100 * diff:+.0f} [{100 * low:+.0f}, {100 * high:+.0f}]")
         return "; ".join(parts) or NOT_RUN
 
+    body = {m.label: [cell(m, c) for c in cells] for m in ours}
+    if all(entry == NOT_RUN for cols in body.values() for entry in cols):
+        return ""
     text = ("Success points above the baselines of the target (HDFlow at least 20 above Diffusion Policy and above "
             "ACT), with the difference's 95% interval (Newcombe's score method; pooled rows count every training "
             "seed's episodes as independent, so their interval is too narrow):\n\n")
-    text += "| method | " + " | ".join(cell_name(*c) for c in cells) + " |\n" + "| --- " * (1 + len(cells)) + "|\n"
-    return text + "".join(f"| {m.label} | " + " | ".join(cell(m, c) for c in cells) + " |\n" for m in ours) + "\n"
+    text += table_head([cell_name(*c) for c in cells])
+    return text + "".join(f"| {label} | " + " | ".join(cols) + " |\n" for label, cols in body.items()) + "\n"
 
 
 def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Method], cells: list[tuple[str, str]],
