@@ -10,9 +10,11 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
   HDFlow row's success points above them with the difference's 95% interval (the target's measure), the budgets,
   every command, machine and date (appended: earlier sections stay); the same section replaces this table's block
   in benchmarks/results/README.md;
-- ``<table>/<task>_<level>/<method>_seed<n>.json``: each evaluation's raw eval_info.json, n its training seed
-  (with several ``--seeds`` each method is trained and evaluated once per seed, and a cell pools the seeds'
-  episodes and lists each seed's count, the spread the pooled interval does not show);
+- ``<table>/<task>_<level>/<method>_steps<S>_bs<B>_seed<n>_eval_ep<E>_seed<e>.json``: each evaluation's raw
+  eval_info.json, named after its run's folders (n the training seed, E episodes from env seed e), so runs with
+  other budgets never replace each other's (with several ``--seeds`` each method is trained and evaluated once
+  per seed, and a cell pools the seeds' episodes and lists each seed's count, the spread the pooled interval does
+  not show);
 - PNG plots, named after the table, the section's cells and its date (``<cells>_<date>`` e.g.
   ``one_leg_low_lamp_low_20261222T093044``), so that a later section never replaces the figures an earlier one
   shows: ``<table>_<cells>_<date>_success.png`` (bars with intervals); ``planner_<cells>_<date>_latency_vs_success.png``
@@ -555,7 +557,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     out = args.results_dir
     for row in run_rows:
-        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{row['method']}_seed{row['seed']}.json"
+        # Named after the run's folders (method, budget, training seed; episodes, env seed): a run with another
+        # budget or episode count gets a file of its own instead of replacing this one's.
+        info = Path(row["eval_info"])
+        raw = out / args.table / f"{row['task']}_{row['level']}" / f"{info.parent.parent.name}_{info.parent.name}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(row["eval_info"], raw)
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run

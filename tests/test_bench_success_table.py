@@ -218,7 +218,8 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     results = tmp_path / "results" / "success_table"
     assert [(r["method"], r["episodes"]) for r in rows] == [("hdflow", 2), ("bc_mlp", 2)]
     for row in rows:
-        raw = json.loads((results / "main" / "one_leg_low" / f"{row['method']}_seed0.json").read_text())
+        raw_name = f"{row['method']}_steps4_bs4_seed0_eval_ep2_seed30000_len20.json"
+        raw = json.loads((results / "main" / "one_leg_low" / raw_name).read_text())
         assert raw == json.loads(Path(row["eval_info"]).read_text()) and raw["overall"]["n_episodes"] == 2
         assert shlex.split(row["train_command"])[0] == "lerobot-train" and "--steps=4" in row["train_command"]
         assert "--seed=30000" in row["eval_command"] and "--eval.n_episodes=2" in row["eval_command"]
