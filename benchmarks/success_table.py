@@ -10,8 +10,8 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
   HDFlow row's success points above them with the difference's 95% interval (the target's measure), the budgets,
   every command, machine and date (appended: earlier sections stay); the same section replaces this table's block
   in benchmarks/results/README.md;
-- ``<table>/<task>_<level>/<method>_steps<S>_bs<B>_seed<n>_eval_ep<E>_seed<e>.json``: each evaluation's raw
-  eval_info.json, named after its run's folders (n the training seed, E episodes from env seed e), so runs with
+- ``<table>/<task>_<level>/<method>_steps<S>_bs<B>_seed<n>_eval_ep<E>_seed<e>[_len<L>].json``: each evaluation's
+  raw eval_info.json, named after its run's folders (n the training seed, E episodes from env seed e), so runs with
   other budgets never replace each other's (with several ``--seeds`` each method is trained and evaluated once
   per seed, and a cell pools the seeds' episodes and lists each seed's count, the spread the pooled interval does
   not show);
@@ -562,7 +562,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         info = Path(row["eval_info"])
         raw = out / args.table / f"{row['task']}_{row['level']}" / f"{info.parent.parent.name}_{info.parent.name}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(row["eval_info"], raw)
+        shutil.copyfile(info, raw)
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run
     latency_ms = timing_load = None
 
