@@ -246,9 +246,11 @@ def run_in_workers(settings: EnvSettings, fn: Callable, num_workers: int):
         _init_worker(settings)
         return (lambda items: map(fn, items)), (lambda: _worker_env.close())
     # forkserver: workers start clean (no inherited GL context or torch threads), as in LeRobot's eval.
-    # Preloading this module lets the server pay the import of sim_envs (and LeRobot) once, not per worker.
+    # Preloading lets the server pay the import of the simulator (and LeRobot) once, not per worker. Not
+    # this module itself: under ``python -m sim_envs.record`` each worker reruns it as its main module,
+    # and runpy warns when that module is already imported.
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["sim_envs.record"])
+    context.set_forkserver_preload(["sim_envs.env", "sim_envs.experts"])
     pool = context.Pool(num_workers, _init_worker, (settings,))
     return (lambda items: ordered_imap(pool, fn, items, window=2 * num_workers)), pool.terminate
 

@@ -1,6 +1,8 @@
 """The expert recorder: labels from the env, LeRobotDataset v3 output, determinism, overwrite safety."""
 
 import json
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -80,6 +82,17 @@ def test_same_seed_same_data_with_workers(state_dataset, tmp_path):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     again = json.loads((other / RECORDING_INFO).read_text())
     assert again["episodes"] == summary["episodes"]
+
+
+def test_cli_with_workers_prints_no_runpy_warning(tmp_path):
+    """``python -m sim_envs.record --num-workers 2`` (the demo's call) keeps stderr free of runpy's warning."""
+    out = subprocess.run(
+        [sys.executable, "-m", "sim_envs.record", "--task", "one_leg", "--randomness", "low", "--obs-type", "state",
+         "--successes", "0", "--failures", "1", "--root", str(tmp_path / "ds"), "--repo-id", "local/test",
+         "--num-workers", "2", "--max-episode-steps", "30"],
+        capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "found in sys.modules" not in out.stderr, out.stderr
 
 
 def test_refuses_to_overwrite_then_overwrites(state_dataset, tmp_path):
