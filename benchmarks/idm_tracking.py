@@ -7,12 +7,18 @@ Two measures on a checkpoint (stage 1 is enough):
 2. Oracle-plan tracking in the simulator, a_t = IDM(z_t, z*_{t+1}) with z_t the policy's own filtered latent,
    which is what the MPC loop does along a perfect plan. Two oracles (--plan):
    "expert": the scripted expert is run once on the seed and its filtered latents z*_t are kept, then the
-   seed is replayed following them in time; "nearest": at every step z*_{t+1} is the next latent of the
+   seed is replayed following them in time (with --expert-offset k the IDM reads one step towards the
+   expert's latent k steps ahead, as the recipe's idm_target_offset reads a plan); "nearest": at every step z*_{t+1} is the next latent of the
    demonstration frame (successful episodes of the dataset) nearest to z_t, a perfect planner re-planned
    at every step from wherever the robot is. A third, "expert-subgoals" (needs trained planners), keeps
    the checkpoint's low level: the subgoal is the expert's latent at the next multiple of H (as the MPC
    loop re-chooses it every H steps), the segment is re-planned from z_t at every step and the IDM reads
    its first latent: a perfect high level, to separate the low level + IDM from the high level.
+   "expert-subgoals-mpc" does the same through the policy's own MPC loop (`select_action`, with its replanning,
+   segment clock and IDM target as the checkpoint, or --inference, sets them): only the high level's sample is
+   replaced, by the expert's latents H, 2H, ... steps after the step it plans at. With --low-level line the
+   low level's segment is replaced too, by the straight line in latent space from the current latent to the
+   subgoal, to tell whether the learned segments help or hurt.
    Reported: phases completed, and (expert oracles) how far the end effector and the first part are from
    the expert's at a few times.
 
@@ -20,7 +26,8 @@ A policy cannot execute better than its IDM tracks a perfect plan, so this separ
 problems from planner problems. Results go to benchmarks/results/idm_tracking.md (appended per run).
 
 Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
-           --dataset-root <dataset> [--plan expert|nearest|expert-subgoals] [--seeds 3] [--max-steps 400] [--label text]
+           --dataset-root <dataset> [--plan expert|nearest|expert-subgoals|expert-subgoals-mpc]
+           [--low-level learned|line] [--inference NAME=VALUE] [--expert-offset K] [--seeds 3] [--max-steps 400] [--label text]
 """
 
 import argparse
@@ -28,17 +35,16 @@ import json
 
 import numpy as np
 import torch
+from closed_loop_probe import add_inference_overrides, load_policy, observation_batch
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from lerobot.policies.factory import make_pre_post_processors
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
-from lerobot_hdflow.modeling_hdflow import HDFlowPolicy
 from sim_envs.env import FrankaAssemblyEnv
 from sim_envs.experts import make_expert
 
 MD_PATH = RESULTS_DIR / "idm_tracking.md"
-REPORT_TIMES = (10, 20, 40, 80, 160)
+REPORT_TIMES = (10, 20, 40, 80, 160, 320, 640)
 
 
 @torch.no_grad()
@@ -113,25 +119,68 @@ def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest:
     return {"seed": seed, "phases": int(info["phases_completed"]), "success": bool(info["is_success"])}
 
 
-def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "expert") -> dict:
+class ExpertSubgoals:
+    """Stands in for the high level's sampler: subgoal j of a plan made at step `step` is the expert's latent
+    (j + 1) * H steps later (its last latent past its end)."""
+
+    def __init__(self, expert_latents: list[torch.Tensor], to_planner, subgoal_interval: int, num_subgoals: int):
+        self.latents, self.to_planner = torch.cat(expert_latents), to_planner
+        self.offsets = subgoal_interval * torch.arange(1, num_subgoals + 1)
+        self.step = 0
+
+    def sample(self, z_start: torch.Tensor, z_goal: torch.Tensor, **guidance) -> torch.Tensor:
+        at = (self.step + self.offsets).clamp(max=len(self.latents) - 1)
+        return self.to_planner(self.latents[at])[None].expand(z_start.shape[0], -1, -1)
+
+
+class StraightSegments:
+    """Stands in for the low level's sampler: the straight line from z_start to z_end in H steps."""
+
+    def __init__(self, length: int):
+        self.fractions = torch.arange(1, length + 1, dtype=torch.float32)[None, :, None] / length
+
+    def sample(self, z_start: torch.Tensor, z_end: torch.Tensor, **_) -> torch.Tensor:
+        return z_start[:, None] + self.fractions * (z_end - z_start)[:, None]
+
+
+def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "expert", low_level: str = "learned",
+          expert_offset: int = 1) -> dict:
     env = FrankaAssemblyEnv(task=task, randomness=randomness, obs_type="state")
     expert = make_expert(env, seed=seed)
     expert_latents, expert_info, expert_trace = rollout(env, seed, policy, pre, lambda obs, z, t: expert.act(obs),
                                                         max_steps, on_reset=expert.reset)
     last = len(expert_latents) - 1
-    low_level, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
+    low_level_net, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
     h, generator = policy.config.subgoal_interval, torch.Generator().manual_seed(seed)
 
     def next_latent(z, t):
-        if plan == "expert":
-            return expert_latents[min(t + 1, last)]
+        if plan == "expert":  # z + (z*_{t+k} - z) / k, k shortened where the expert's episode ends sooner
+            k = max(1, min(expert_offset, last - t))
+            return z + (expert_latents[min(t + k, last)] - z) / k
         subgoal = expert_latents[min((t // h + 1) * h, last)]
-        return to_planner.inverse(low_level.sample(to_planner(z), to_planner(subgoal), generator=generator))[:, 0]
+        return to_planner.inverse(low_level_net.sample(to_planner(z), to_planner(subgoal), generator=generator))[:, 0]
 
     def idm_towards_expert(obs, z, t):
         return post(policy.world_model.inverse_dynamics(z, next_latent(z, t))).numpy()[0]
 
-    _, info, trace = rollout(env, seed, policy, pre, idm_towards_expert, max_steps)
+    act, on_reset = idm_towards_expert, None
+    if plan == "expert-subgoals-mpc":
+        subgoals = ExpertSubgoals(expert_latents, to_planner, h, policy.config.num_subgoals)
+        networks = policy.planning_networks()
+        replaced = {"high_level": subgoals} | ({"low_level": StraightSegments(h)} if low_level == "line" else {})
+        policy.planning_networks = lambda: networks | replaced
+
+        def act(obs, z, t):
+            subgoals.step = t
+            return post(policy.select_action(observation_batch(pre, obs, env.task_description))).numpy()[0]
+
+        def on_reset():
+            policy.reset()
+            torch.manual_seed(seed)
+
+    _, info, trace = rollout(env, seed, policy, pre, act, max_steps, on_reset=on_reset)
+    if plan == "expert-subgoals-mpc":
+        del policy.planning_networks  # back to the class's method
     deviation = {}
     for t in REPORT_TIMES:
         if t < min(len(trace), len(expert_trace)):
@@ -156,6 +205,17 @@ def markdown(result: dict, info: dict) -> str:
     if result["plan"] == "expert-subgoals":
         lines.append(f"Oracle: the expert's latent every H = {result['subgoal_interval']} steps as the subgoal, the "
                      "checkpoint's low level re-planned at every step, the IDM on its first latent.\n\n")
+    if result["plan"] == "expert" and result["expert_offset"] > 1:
+        k = result["expert_offset"]
+        lines.append(f"Oracle: the expert's latents, the IDM reading z_t + (z*_(t+{k}) - z_t) / {k} (as the recipe's "
+                     f"idm_target_offset reads its plans).\n\n")
+    if result["plan"] == "expert-subgoals-mpc":
+        segments = ("the straight line from the current latent to the subgoal (--low-level line)"
+                    if result["low_level"] == "line" else "the checkpoint's low level")
+        overrides = ", ".join(result["inference"]) or "none"
+        lines.append("Oracle: the policy's own MPC loop (`select_action`) with the high level's subgoals replaced by the "
+                     f"expert's latents H, 2H, ... steps after each planning step (H = {result['subgoal_interval']}); "
+                     f"segments: {segments}; inference overrides: {overrides}.\n\n")
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
                  "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
     for row in result["tracking"]:
@@ -172,20 +232,31 @@ def main() -> None:
     p.add_argument("--randomness", default="low")
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=400)
-    p.add_argument("--plan", choices=("expert", "nearest", "expert-subgoals"), default="expert",
+    p.add_argument("--plan", choices=("expert", "nearest", "expert-subgoals", "expert-subgoals-mpc"), default="expert",
                    help="the oracle plan: the expert's latents in time, the nearest demonstration frame's next latent, "
-                        "or the checkpoint's low level towards the expert's latents every H steps")
+                        "the checkpoint's low level towards the expert's latents every H steps, or the policy's MPC loop "
+                        "with the expert's latents as its subgoals")
+    p.add_argument("--low-level", choices=("learned", "line"), default="learned",
+                   help="expert-subgoals-mpc: the checkpoint's segments or straight lines to the subgoal")
+    p.add_argument("--expert-offset", type=int, default=1,
+                   help="expert: the IDM reads z_t + (z*_{t+k} - z_t) / k (1: the expert's next latent itself; the "
+                        "recipe's idm_target_offset reads its plans this way)")
+    add_inference_overrides(p)
     p.add_argument("--label", default="")
     args = p.parse_args()
+    if (args.low_level != "learned" or args.inference) and args.plan != "expert-subgoals-mpc":
+        raise SystemExit("--low-level and --inference change the policy's MPC loop: they need --plan expert-subgoals-mpc.")
+    if args.expert_offset < 1 or (args.expert_offset > 1 and args.plan != "expert"):
+        raise SystemExit(f"--expert-offset must be >= 1 and goes with --plan expert, got {args.expert_offset}.")
     torch.manual_seed(0)
-    policy = HDFlowPolicy.from_pretrained(args.checkpoint).eval()
-    if args.plan == "expert-subgoals" and not policy.planners_trained:
-        raise SystemExit("--plan expert-subgoals runs the checkpoint's low level: give a checkpoint after stage 2.")
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=args.checkpoint)
+    policy, pre, post = load_policy(args.checkpoint, args.inference)
+    if args.plan.startswith("expert-subgoals") and not policy.planners_trained:
+        raise SystemExit(f"--plan {args.plan} runs the checkpoint's low level: give a checkpoint after stage 2.")
     info = machine_info()
     result = {"label": args.label or args.checkpoint, "command": command_line(), "date": now(),
               "checkpoint": args.checkpoint, "dataset": args.dataset_root, "task": args.task,
               "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps,
+              "low_level": args.low_level, "inference": args.inference, "expert_offset": args.expert_offset,
               "subgoal_interval": policy.config.subgoal_interval}
     result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
     nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
@@ -195,7 +266,8 @@ def main() -> None:
         if args.plan == "nearest":
             row = track_nearest(policy, pre, post, args.task, args.randomness, seed, args.max_steps, nearest)
         else:
-            row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps, args.plan)
+            row = track(policy, pre, post, args.task, args.randomness, seed, args.max_steps, args.plan, args.low_level,
+                        args.expert_offset)
         print(json.dumps(row), flush=True)
         result["tracking"].append(row)
     append_result(MD_PATH, markdown(result, info))
