@@ -5,20 +5,20 @@ Two measures on a checkpoint (stage 1 is enough):
 1. Fit on the training data: R^2 of IDM(z_t, z_{t+1}) per action dimension over the filtered latents of
    the dataset's successful episodes, and the decoder's reconstruction error per observation feature.
 2. Oracle-plan tracking in the simulator, a_t = IDM(z_t, z*_{t+1}) with z_t the policy's own filtered latent,
-   which is what the MPC loop does along a perfect plan. Two oracles (--plan):
-   "expert": the scripted expert is run once on the seed and its filtered latents z*_t are kept, then the
-   seed is replayed following them in time (with --expert-offset k the IDM reads one step towards the
-   expert's latent k steps ahead, as the recipe's idm_target_offset reads a plan); "nearest": at every step z*_{t+1} is the next latent of the
-   demonstration frame (successful episodes of the dataset) nearest to z_t, a perfect planner re-planned
-   at every step from wherever the robot is. A third, "expert-subgoals" (needs trained planners), keeps
-   the checkpoint's low level: the subgoal is the expert's latent at the next multiple of H (as the MPC
-   loop re-chooses it every H steps), the segment is re-planned from z_t at every step and the IDM reads
-   its first latent: a perfect high level, to separate the low level + IDM from the high level.
-   "expert-subgoals-mpc" does the same through the policy's own MPC loop (`select_action`, with its replanning,
-   segment clock and IDM target as the checkpoint, or --inference, sets them): only the high level's sample is
-   replaced, by the expert's latents H, 2H, ... steps after the step it plans at. With --low-level line the
-   low level's segment is replaced too, by the straight line in latent space from the current latent to the
-   subgoal, to tell whether the learned segments help or hurt.
+   which is what the MPC loop does along a perfect plan. Four oracles (--plan): "expert": the scripted expert is
+   run once on the seed and its filtered latents z*_t are kept, then the seed is replayed following them in time
+   (with --expert-offset k the IDM reads one step towards the expert's latent k steps ahead, as the recipe's
+   idm_target_offset reads a plan); "nearest": at every step z*_{t+1} is the next latent of the demonstration
+   frame (successful episodes of the dataset) nearest to z_t, a perfect planner re-planned at every step from
+   wherever the robot is. A third, "expert-subgoals" (needs trained planners), keeps the checkpoint's low level:
+   the subgoal is the expert's latent at the next multiple of H (as the MPC loop re-chooses it every H steps),
+   the segment is re-planned from z_t at every step and the IDM reads its first latent: a perfect high level, to
+   separate the low level + IDM from the high level. "expert-subgoals-mpc" does the same through the policy's own
+   MPC loop (`select_action`, with its replanning, segment clock and IDM target as the checkpoint, or
+   --inference, sets them): only the high level's sample is replaced, by the expert's latents H, 2H, ... steps
+   after the step it plans at. With --low-level line the low level's segment is replaced too, by the straight
+   line in latent space from the current latent to the subgoal, to tell whether the learned segments help or
+   hurt.
    Reported: phases completed, and (expert oracles) how far the end effector and the first part are from
    the expert's at a few times.
 
@@ -27,7 +27,8 @@ problems from planner problems. Results go to benchmarks/results/idm_tracking.md
 
 Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
            --dataset-root <dataset> [--plan expert|nearest|expert-subgoals|expert-subgoals-mpc]
-           [--low-level learned|line] [--inference NAME=VALUE] [--expert-offset K] [--seeds 3] [--max-steps 400] [--label text]
+           [--low-level learned|line] [--inference NAME=VALUE] [--expert-offset K] [--seeds 3] [--max-steps 400]
+           [--label text]
 """
 
 import argparse
@@ -213,8 +214,9 @@ def markdown(result: dict, info: dict) -> str:
         segments = ("the straight line from the current latent to the subgoal (--low-level line)"
                     if result["low_level"] == "line" else "the checkpoint's low level")
         overrides = ", ".join(result["inference"]) or "none"
-        lines.append("Oracle: the policy's own MPC loop (`select_action`) with the high level's subgoals replaced by the "
-                     f"expert's latents H, 2H, ... steps after each planning step (H = {result['subgoal_interval']}); "
+        lines.append("Oracle: the policy's own MPC loop (`select_action`) with the high level's subgoals replaced by "
+                     f"the expert's latents H, 2H, ... steps after each planning step "
+                     f"(H = {result['subgoal_interval']}); "
                      f"segments: {segments}; inference overrides: {overrides}.\n\n")
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
                  "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
@@ -232,10 +234,11 @@ def main() -> None:
     p.add_argument("--randomness", default="low")
     p.add_argument("--seeds", type=int, default=3, help="env seeds 10000.. (not the dataset's)")
     p.add_argument("--max-steps", type=int, default=400)
-    p.add_argument("--plan", choices=("expert", "nearest", "expert-subgoals", "expert-subgoals-mpc"), default="expert",
+    p.add_argument("--plan", choices=("expert", "nearest", "expert-subgoals", "expert-subgoals-mpc"),
+                   default="expert",
                    help="the oracle plan: the expert's latents in time, the nearest demonstration frame's next latent, "
-                        "the checkpoint's low level towards the expert's latents every H steps, or the policy's MPC loop "
-                        "with the expert's latents as its subgoals")
+                        "the checkpoint's low level towards the expert's latents every H steps, or the policy's MPC "
+                        "loop with the expert's latents as its subgoals")
     p.add_argument("--low-level", choices=("learned", "line"), default="learned",
                    help="expert-subgoals-mpc: the checkpoint's segments or straight lines to the subgoal")
     p.add_argument("--expert-offset", type=int, default=1,
@@ -245,7 +248,8 @@ def main() -> None:
     p.add_argument("--label", default="")
     args = p.parse_args()
     if (args.low_level != "learned" or args.inference) and args.plan != "expert-subgoals-mpc":
-        raise SystemExit("--low-level and --inference change the policy's MPC loop: they need --plan expert-subgoals-mpc.")
+        raise SystemExit("--low-level and --inference change the policy's MPC loop: they need "
+                         "--plan expert-subgoals-mpc.")
     if args.expert_offset < 1 or (args.expert_offset > 1 and args.plan != "expert"):
         raise SystemExit(f"--expert-offset must be >= 1 and goes with --plan expert, got {args.expert_offset}.")
     torch.manual_seed(0)
