@@ -41,11 +41,12 @@ from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, ma
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
-from sim_envs.env import FrankaAssemblyEnv
+from sim_envs.env import POSITION_SCALE, FrankaAssemblyEnv
 from sim_envs.experts import make_expert
 
 MD_PATH = RESULTS_DIR / "idm_tracking.md"
 REPORT_TIMES = (10, 20, 40, 80, 160, 320, 640)
+COMMANDED_TCP = 14  # agent_pos[14:17]: the controller's TCP target, which the position actions move
 
 
 @torch.no_grad()
@@ -88,19 +89,28 @@ class NearestDemonstration:
         return self.next[d.argmin()][None]
 
 
-def rollout(env, seed, policy, pre, act_fn, max_steps, on_reset=None):
-    """One episode with act_fn(obs, latent, step) -> action; returns (latents, final info, trace)."""
-    wm, keys = policy.world_model, list(policy.config.world_model_input_features)
+def filter_step(policy, pre, state, agent_pos: np.ndarray, environment_state: np.ndarray):
+    """The world model's filter state after one raw `state` observation."""
+    batch = pre({"observation.state": torch.as_tensor(agent_pos, dtype=torch.float32)[None],
+                 "observation.environment_state": torch.as_tensor(environment_state, dtype=torch.float32)[None]})
+    keys = list(policy.config.world_model_input_features)
+    with torch.no_grad():
+        return policy.world_model.observe_step(state, {k: batch[k] for k in keys}, None)
+
+
+def rollout(env, seed, policy, pre, act_fn, max_steps, on_reset=None, visited: list | None = None):
+    """One episode with act_fn(obs, latent, step) -> action; returns (latents, final info, trace). With `visited`,
+    appends (filter state before the step, observation) of every step to it."""
+    wm = policy.world_model
     obs, _ = env.reset(seed=seed)
     if on_reset is not None:
         on_reset()
     state, latents, trace, info = wm.initial_state(1), [], [], {}
     for step in range(max_steps):
-        batch = pre({"observation.state": torch.as_tensor(obs["agent_pos"], dtype=torch.float32)[None],
-                     "observation.environment_state": torch.as_tensor(obs["environment_state"],
-                                                                      dtype=torch.float32)[None]})
+        if visited is not None:
+            visited.append((state, {k: v.copy() for k, v in obs.items()}))
+        state = filter_step(policy, pre, state, obs["agent_pos"], obs["environment_state"])
         with torch.no_grad():
-            state = wm.observe_step(state, {k: batch[k] for k in keys}, None)
             latents.append(wm.latent(state))
             action = act_fn(obs, latents[-1], step)
         obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1).astype(np.float32))
@@ -118,6 +128,26 @@ def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest:
 
     _, info, _ = rollout(env, seed, policy, pre, idm_towards_nearest, max_steps)
     return {"seed": seed, "phases": int(info["phases_completed"]), "success": bool(info["is_success"])}
+
+
+def offset_response(policy, post, pre, visited: list, latents: list[torch.Tensor], every: int = 10,
+                    offset_m: float = 0.015) -> float:
+    """How much of a position correction the IDM commands: the expert's hand at step t (its TCP and the commanded
+    TCP together) is moved `offset_m` along x or y, and IDM(z', z*_{t+1}) - IDM(z*_t, z*_{t+1}) in that axis is
+    divided by the action that undoes the move in one step (-offset_m / POSITION_SCALE). 1: the IDM steers back to
+    its target from there; 0: it ignores where its current state is. Median over every `every`-th step and both axes."""
+    ratios = []
+    with torch.no_grad():
+        for t in range(0, len(latents) - 1, every):
+            state, obs = visited[t]
+            base = post(policy.world_model.inverse_dynamics(latents[t], latents[t + 1]))[0]
+            for axis in (0, 1):
+                moved = obs["agent_pos"].copy()
+                moved[[axis, COMMANDED_TCP + axis]] += offset_m
+                z_moved = policy.world_model.latent(filter_step(policy, pre, state, moved, obs["environment_state"]))
+                action = post(policy.world_model.inverse_dynamics(z_moved, latents[t + 1]))[0]
+                ratios.append(float(action[axis] - base[axis]) / (-offset_m / POSITION_SCALE))
+    return round(float(np.median(ratios)), 3)
 
 
 class ExpertSubgoals:
@@ -148,8 +178,9 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
           expert_offset: int = 1) -> dict:
     env = FrankaAssemblyEnv(task=task, randomness=randomness, obs_type="state")
     expert = make_expert(env, seed=seed)
+    visited = []
     expert_latents, expert_info, expert_trace = rollout(env, seed, policy, pre, lambda obs, z, t: expert.act(obs),
-                                                        max_steps, on_reset=expert.reset)
+                                                        max_steps, on_reset=expert.reset, visited=visited)
     last = len(expert_latents) - 1
     low_level_net, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
     h, generator = policy.config.subgoal_interval, torch.Generator().manual_seed(seed)
@@ -189,7 +220,7 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
                             round(100 * float(np.linalg.norm(trace[t][1] - expert_trace[t][1])), 1))
     return {"seed": seed, "expert_phases": int(expert_info["phases_completed"]),
             "phases": int(info["phases_completed"]), "success": bool(info["is_success"]),
-            "deviation_cm": deviation}
+            "deviation_cm": deviation, "offset_response": offset_response(policy, post, pre, visited, expert_latents)}
 
 
 def markdown(result: dict, info: dict) -> str:
@@ -218,11 +249,15 @@ def markdown(result: dict, info: dict) -> str:
                      f"the expert's latents H, 2H, ... steps after each planning step "
                      f"(H = {result['subgoal_interval']}); "
                      f"segments: {segments}; inference overrides: {overrides}.\n\n")
+    lines.append("IDM offset response: the share of a 1.5 cm displacement of the expert's hand that the IDM, aimed at "
+                 "the expert's next latent, commands back in one step (1: all of it, 0: none; median over every 10th "
+                 "step of the expert's episode, x and y).\n\n")
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
-                 "expert at t (cm) |\n| --- | --- | --- | --- | --- |\n")
+                 "expert at t (cm) | IDM offset response |\n| --- | --- | --- | --- | --- | --- |\n")
     for row in result["tracking"]:
         dev = ", ".join(f"t={t}: {ee}/{part}" for t, (ee, part) in row["deviation_cm"].items())
-        lines.append(f"| {row['seed']} | {row['expert_phases']} | {row['phases']} | {row['success']} | {dev} |\n")
+        lines.append(f"| {row['seed']} | {row['expert_phases']} | {row['phases']} | {row['success']} | {dev} | "
+                     f"{row['offset_response']} |\n")
     return "".join(lines) + "\n"
 
 

@@ -25,6 +25,7 @@ VALID_STAGE1_WINDOWS = ("memory", "loader")
 VALID_IDM_EPISODES = ("all", "successful")
 VALID_SEGMENT_CLOCKS = ("segment", "subgoal")
 VALID_IDM_TARGETS = ("step", "ahead")
+VALID_IDM_LOOKAHEAD_LABELS = ("first", "mean")
 
 # Subgoal intervals H of the paper's Table "Task-dependent high-level planning subgoal intervals":
 # each is the task's maximum episode length divided by K = 20 (paper-notes item 2).
@@ -166,6 +167,11 @@ class HDFlowConfig(PreTrainedConfig):
     # A "step" target cannot tell a one-step move from the first step of a k-step path, whose first action may
     # differ (a back-off before a lift: benchmarks/results/closed_loop_trace.md, lamp).
     idm_target: str = "step"
+    # The refit's label for a "step" target: "first", the recorded a_t; "mean", the mean of a_t .. a_{t+k-1}, the
+    # action that repeated k times covers what the recorded k did. With "first" the target's step explains little of
+    # a_t beyond what z_t's context does, and the fitted IDM barely reacts to where its target is: moving the current
+    # state 1.5 cm off the target changed its command by about 5% of the correction (benchmarks/results/idm_tracking.md).
+    idm_lookahead_label: str = "first"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -269,6 +275,7 @@ class HDFlowConfig(PreTrainedConfig):
             "idm_episodes": (self.idm_episodes, VALID_IDM_EPISODES),
             "segment_clock": (self.segment_clock, VALID_SEGMENT_CLOCKS),
             "idm_target": (self.idm_target, VALID_IDM_TARGETS),
+            "idm_lookahead_label": (self.idm_lookahead_label, VALID_IDM_LOOKAHEAD_LABELS),
         }
         for name, (value, valid) in choices.items():
             if value not in valid:
@@ -315,6 +322,13 @@ class HDFlowConfig(PreTrainedConfig):
                 f"reads the one `idm_target_offset` steps ahead: it needs idm_lookahead > 1 and >= idm_target_offset, "
                 f"got {self.idm_lookahead} and {self.idm_target_offset} "
                 f"(e.g. --policy.idm_lookahead={max(2, self.idm_target_offset)})."
+            )
+        if self.idm_lookahead_label != "first" and (self.idm_lookahead == 1 or self.idm_target == "ahead"):
+            raise ValueError(
+                f"`idm_lookahead_label={self.idm_lookahead_label!r}` labels the stage-2 refit's targets one step towards "
+                f"a latent up to idm_lookahead steps ahead: it needs idm_lookahead > 1 and idm_target='step' (a "
+                f"multi-step IDM predicts the first action of its path), got idm_lookahead={self.idm_lookahead}, "
+                f"idm_target={self.idm_target!r}."
             )
         if self.idm_target_offset > self.subgoal_interval:
             raise ValueError(

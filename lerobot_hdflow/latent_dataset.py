@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
 
+from .configuration_hdflow import VALID_IDM_LOOKAHEAD_LABELS
 from .processor_hdflow import normalization_stats
 
 logger = logging.getLogger(__name__)
@@ -195,6 +196,14 @@ def medoid(points: Tensor) -> Tensor:
     return points[torch.cdist(points, points).sum(dim=1).argmin()]
 
 
+def mean_actions(actions: Tensor, t: Tensor, k: Tensor) -> Tensor:
+    """Mean of actions[t_i : t_i + k_i] for each i: (N, A), (B,), (B,) -> (B, A)."""
+    steps = torch.arange(int(k.max()), device=actions.device)
+    taken = steps[None] < k[:, None]  # (B, k_max)
+    rows = actions[(t[:, None] + steps[None]).clamp(max=len(actions) - 1)]  # (B, k_max, A)
+    return (rows * taken[..., None]).sum(1) / k[:, None].to(actions.dtype)
+
+
 @dataclass
 class LatentDataset:
     """Latents of all kept episodes, concatenated, with per-episode metadata (all on one device).
@@ -264,18 +273,22 @@ class LatentDataset:
         return {"segment": segment, "z_start": self.latents[s], "z_end": segment[:, -1]}
 
     def sample_lookahead_pairs(self, batch_size: int, max_lookahead: int, successful_only: bool,
-                               generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """IDM targets on the straight line towards the latent k ~ U{1..max_lookahead} steps ahead, labelled a_t
-        ("z_target"), and that latent itself with its k ("z_ahead", "offset") for a multi-step IDM."""
+                               generator: torch.Generator | None = None, label: str = "first") -> dict[str, Tensor]:
+        """IDM targets on the straight line towards the latent k ~ U{1..max_lookahead} steps ahead ("z_target"), and
+        that latent itself with its k ("z_ahead", "offset") for a multi-step IDM. The label ("action") is a_t with
+        `label` "first", or with "mean" the mean of a_t .. a_{t+k-1}: the one action that, repeated k times,
+        moves a delta-action controller as far as the recorded k did (the step the target asks for)."""
         if not 1 <= max_lookahead <= self.segment_length:
             raise ValueError(f"max_lookahead must be in [1, {self.segment_length}], got {max_lookahead}.")
+        if label not in VALID_IDM_LOOKAHEAD_LABELS:
+            raise ValueError(f"label must be one of {VALID_IDM_LOOKAHEAD_LABELS}, got {label!r}.")
         episodes = self._episodes(True if successful_only else None, batch_size, generator)
         t = self.starts[episodes] + self._starts(episodes, generator)
         k = torch.randint(1, max_lookahead + 1, (batch_size,), generator=generator).to(t.device)
         z_t = self.latents[t]
         step = (self.latents[t + k] - z_t) / k[:, None].to(z_t.dtype)
-        return {"z_t": z_t, "z_target": z_t + step, "z_ahead": self.latents[t + k], "offset": k,
-                "action": self.actions[t]}
+        action = self.actions[t] if label == "first" else mean_actions(self.actions, t, k)
+        return {"z_t": z_t, "z_target": z_t + step, "z_ahead": self.latents[t + k], "offset": k, "action": action}
 
     def manifold_bank(self, size: int, seed: int = 0) -> Tensor:
         """`size` successful plans (at most one per start state) from seeded random starts."""

@@ -428,7 +428,7 @@ class HDFlowPolicy(PreTrainedPolicy):
         if cfg.idm_lookahead > 1:
             # Raw latents, as the IDM reads them at inference; no other network sees this term, so it needs no weight.
             pairs = data.sample_lookahead_pairs(cfg.idm_lookahead_batch_size, cfg.idm_lookahead,
-                                                cfg.idm_episodes == "successful")
+                                                cfg.idm_episodes == "successful", label=cfg.idm_lookahead_label)
             ahead = cfg.idm_target == "ahead"
             error = self.world_model.inverse_dynamics.squared_error(
                 pairs["z_t"], pairs["z_ahead" if ahead else "z_target"], pairs["action"],
@@ -676,7 +676,9 @@ class HDFlowPolicy(PreTrainedPolicy):
                             f"recorded consecutive latents (stage 1), refit in stage 2 on "
                             + ("targets towards the latent" if c.idm_target == "step" else
                                "the latent and its number of steps (a multi-step IDM),")
-                            + f" up to {c.idm_lookahead} steps ahead"),
+                            + f" up to {c.idm_lookahead} steps ahead"
+                            + (", labelled with the mean action over those steps"
+                               if c.idm_lookahead_label == "mean" else "")),
             "segment_replanning": self._segment_replanning_description(),
             "idm_reads": ("the planned next latent" if c.idm_target_offset == 1 else
                           f"one step towards the planned latent {c.idm_target_offset} steps ahead"

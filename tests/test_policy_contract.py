@@ -123,6 +123,9 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"idm_target": "far"}, "idm_target"),
         ({"idm_target": "ahead"}, "idm_lookahead > 1"),
         ({"idm_target": "ahead", "idm_lookahead": 3, "idm_target_offset": 4}, ">= idm_target_offset"),
+        ({"idm_lookahead_label": "last", "idm_lookahead": 3}, "idm_lookahead_label"),
+        ({"idm_lookahead_label": "mean"}, "needs idm_lookahead > 1"),
+        ({"idm_lookahead_label": "mean", "idm_lookahead": 3, "idm_target": "ahead"}, "idm_target='step'"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -215,13 +218,19 @@ def test_stage_two_refits_the_inverse_dynamics_alone_on_lookahead_targets(point_
     sampled = []
     original = LatentDataset.sample_lookahead_pairs
 
-    def spy(self, batch_size, max_lookahead, successful_only, generator=None):
-        sampled.append((batch_size, max_lookahead))
-        return original(self, batch_size, max_lookahead, successful_only, generator)
+    def spy(self, batch_size, max_lookahead, successful_only, generator=None, label="first"):
+        sampled.append((batch_size, max_lookahead, label))
+        return original(self, batch_size, max_lookahead, successful_only, generator, label)
 
     monkeypatch.setattr(LatentDataset, "sample_lookahead_pairs", spy)
     logs = train_steps(policy, pre, batches, 3)
-    assert sampled == [(40, 3)] * 3
+    assert sampled == [(40, 3, "first")] * 3
+    policy.config.idm_lookahead_label = "mean"
+    train_steps(policy, pre, batches, 1)
+    assert sampled[-1] == (40, 3, "mean")
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "up to 3 steps ahead, labelled with the mean action over those steps" in card
+    policy.config.idm_lookahead_label = "first"
     assert all(math.isfinite(terms["idm_lookahead_loss"]) and terms["idm_lookahead_loss"] > 0 for terms in logs)
     after = policy.world_model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}

@@ -107,6 +107,13 @@ def test_lookahead_pairs_lie_on_the_line_to_a_later_latent_and_carry_the_recorde
     torch.testing.assert_close(everywhere["z_target"], data.latents[everywhere["z_t"][:, 0].long() + 1])
     with pytest.raises(ValueError, match="max_lookahead"):
         data.sample_lookahead_pairs(4, data.segment_length + 1, successful_only=True)
+    # label="mean": the mean of a_t .. a_{t+k-1}, here t + (k - 1) / 2, on the same pairs as the default.
+    mean = data.sample_lookahead_pairs(400, 3, successful_only=True, generator=torch.Generator().manual_seed(0),
+                                       label="mean")
+    torch.testing.assert_close(mean["z_target"], pairs["z_target"])
+    torch.testing.assert_close(mean["action"][:, 0], t + (pairs["offset"].float() - 1) / 2)
+    with pytest.raises(ValueError, match="label"):
+        data.sample_lookahead_pairs(4, 3, successful_only=True, label="last")
 
 
 def test_medoid_is_the_most_central_point():
