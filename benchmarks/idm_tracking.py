@@ -40,7 +40,8 @@ from closed_loop_probe import add_inference_overrides, load_policy, observation_
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from lerobot_hdflow.latent_dataset import EpisodeFrames, episode_success_table, training_keys
+from lerobot_hdflow.configuration_hdflow import VALID_IDM_LOOKAHEAD_LABELS
+from lerobot_hdflow.latent_dataset import EpisodeFrames, build_latent_dataset, episode_success_table, training_keys
 from sim_envs.env import POSITION_SCALE, FrankaAssemblyEnv
 from sim_envs.experts import make_expert
 
@@ -73,6 +74,29 @@ def fit_on_dataset(policy, root: str) -> dict:
     r2 = 1 - (pred - target).pow(2).mean(0) / target.var(0).clamp(min=1e-12)
     return {"idm_r2": [round(float(x), 3) for x in r2],
             "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}, demo_latents
+
+
+def refit_idm(policy, root: str, label: str, steps: int, lr: float = 1e-3, seed: int = 0) -> list[float]:
+    """Refit the checkpoint's IDM head alone, as stage 2 does with idm_lookahead > 1 (same pairs, batch and episodes,
+    labels `label`), for `steps` Adam steps from its saved weights; returns the loss every 100 steps. The latent
+    dataset is the one stage 2 builds from the recording."""
+    cfg, idm = policy.config, policy.world_model.inverse_dynamics
+    meta = LeRobotDatasetMetadata("local/idm_tracking", root=root)
+    frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
+    data = build_latent_dataset(policy.world_model, cfg, meta, meta.stats, "cpu", episode_frames=frames)
+    optimizer, generator, losses = torch.optim.Adam(idm.parameters(), lr=lr), torch.Generator().manual_seed(seed), []
+    idm.train()
+    for step in range(steps):
+        pairs = data.sample_lookahead_pairs(cfg.idm_lookahead_batch_size, cfg.idm_lookahead,
+                                            cfg.idm_episodes == "successful", generator=generator, label=label)
+        loss = idm.squared_error(pairs["z_t"], pairs["z_target"], pairs["action"]).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step % 100 == 0:
+            losses.append(round(loss.item(), 4))
+    idm.eval()
+    return losses
 
 
 class NearestDemonstration:
@@ -227,6 +251,10 @@ def markdown(result: dict, info: dict) -> str:
     lines = [header(f"IDM tracking of an oracle plan: {result['label']}", info, result["command"], result["date"])]
     lines.append(f"- checkpoint: `{result['checkpoint']}`; dataset: `{result['dataset']}`; "
                  f"{result['task']} / {result['randomness']}\n")
+    if "refit" in result:
+        refit = result["refit"]
+        lines.append(f"- IDM refit first (`--refit-idm {refit['label']}`): {refit['steps']} Adam steps (lr 1e-3) of "
+                     f"the IDM head alone from the checkpoint's weights; loss every 100 steps: {refit['loss']}\n")
     lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
     lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
     if result["plan"] == "nearest":
@@ -279,6 +307,11 @@ def main() -> None:
     p.add_argument("--expert-offset", type=int, default=1,
                    help="expert: the IDM reads z_t + (z*_{t+k} - z_t) / k (1: the expert's next latent itself; the "
                         "recipe's idm_target_offset reads its plans this way)")
+    p.add_argument("--refit-idm", choices=VALID_IDM_LOOKAHEAD_LABELS, default=None,
+                   help="first refit the checkpoint's IDM head alone for --refit-steps with these labels (as "
+                        "--policy.idm_lookahead_label does in stage 2), from its saved weights: an A/B of the labels "
+                        "on one checkpoint, without retraining the planners")
+    p.add_argument("--refit-steps", type=int, default=2000)
     add_inference_overrides(p)
     p.add_argument("--label", default="")
     args = p.parse_args()
@@ -297,6 +330,13 @@ def main() -> None:
               "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps,
               "low_level": args.low_level, "inference": args.inference, "expert_offset": args.expert_offset,
               "subgoal_interval": policy.config.subgoal_interval}
+    if args.refit_idm is not None:
+        if policy.config.idm_lookahead == 1 or policy.config.idm_target != "step":
+            raise SystemExit("--refit-idm refits a one-step-target IDM on k-step pairs: the checkpoint needs "
+                             "idm_lookahead > 1 and idm_target='step'.")
+        result["refit"] = {"label": args.refit_idm, "steps": args.refit_steps,
+                           "loss": refit_idm(policy, args.dataset_root, args.refit_idm, args.refit_steps)}
+        print("refit:", json.dumps(result["refit"]), flush=True)
     result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
     nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
     print("fit:", json.dumps(result["fit"]), flush=True)

@@ -170,7 +170,8 @@ class HDFlowConfig(PreTrainedConfig):
     # The refit's label for a "step" target: "first", the recorded a_t; "mean", the mean of a_t .. a_{t+k-1}, the
     # action that repeated k times covers what the recorded k did. With "first" the target's step explains little of
     # a_t beyond what z_t's context does, and the fitted IDM barely reacts to where its target is: moving the current
-    # state 1.5 cm off the target changed its command by about 5% of the correction (benchmarks/results/idm_tracking.md).
+    # state 1.5 cm off the target changed its command by about 4% of the correction. "mean" raises that to about 17%
+    # but tracked the expert's latents worse at lamp med (benchmarks/results/idm_tracking.md, session 26), so it is off.
     idm_lookahead_label: str = "first"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
