@@ -326,8 +326,8 @@ class HDFlowConfig(PreTrainedConfig):
             )
         if self.idm_lookahead_label != "first" and (self.idm_lookahead == 1 or self.idm_target == "ahead"):
             raise ValueError(
-                f"`idm_lookahead_label={self.idm_lookahead_label!r}` labels the stage-2 refit's targets one step towards "
-                f"a latent up to idm_lookahead steps ahead: it needs idm_lookahead > 1 and idm_target='step' (a "
+                f"`idm_lookahead_label={self.idm_lookahead_label!r}` labels the stage-2 refit's targets one step "
+                f"towards a latent up to idm_lookahead steps ahead: it needs idm_lookahead > 1 and idm_target='step' (a "
                 f"multi-step IDM predicts the first action of its path), got idm_lookahead={self.idm_lookahead}, "
                 f"idm_target={self.idm_target!r}."
             )
