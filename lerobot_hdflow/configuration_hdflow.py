@@ -171,7 +171,8 @@ class HDFlowConfig(PreTrainedConfig):
     # action that repeated k times covers what the recorded k did. With "first" the target's step explains little of
     # a_t beyond what z_t's context does, and the fitted IDM barely reacts to where its target is: moving the current
     # state 1.5 cm off the target changed its command by about 4% of the correction. "mean" raises that to about 17%
-    # but tracked the expert's latents worse at lamp med (benchmarks/results/idm_tracking.md, session 26), so it is off.
+    # and tracks the expert's next latents better at lamp med, but worse read as the recipe reads its plans
+    # (idm_target_offset=10; benchmarks/results/idm_tracking.md, session 26), so it is off.
     idm_lookahead_label: str = "first"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
