@@ -51,10 +51,8 @@ COMMANDED_TCP = 14  # agent_pos[14:17]: the controller's TCP target, which the p
 
 
 @torch.no_grad()
-def fit_on_dataset(policy, root: str) -> dict:
+def fit_on_dataset(policy, meta: LeRobotDatasetMetadata, frames: EpisodeFrames) -> dict:
     cfg, wm = policy.config, policy.world_model
-    meta = LeRobotDatasetMetadata("local/idm_tracking", root=root)
-    frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
     successful = episode_success_table(meta, cfg.success_key)
     obs_keys = list(cfg.world_model_input_features)
     preds, actions, errors, demo_latents = [], [], {k: [] for k in obs_keys}, []
@@ -76,13 +74,12 @@ def fit_on_dataset(policy, root: str) -> dict:
             "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}, demo_latents
 
 
-def refit_idm(policy, root: str, label: str, steps: int, lr: float = 1e-3, seed: int = 0) -> list[float]:
+def refit_idm(policy, meta: LeRobotDatasetMetadata, frames: EpisodeFrames, label: str, steps: int, lr: float = 1e-3,
+              seed: int = 0) -> list[float]:
     """Refit the checkpoint's IDM head alone, as stage 2 does with idm_lookahead > 1 (same pairs, batch and episodes,
     labels `label`), for `steps` Adam steps from its saved weights; returns the loss every 100 steps. The latent
     dataset is the one stage 2 builds from the recording."""
     cfg, idm = policy.config, policy.world_model.inverse_dynamics
-    meta = LeRobotDatasetMetadata("local/idm_tracking", root=root)
-    frames = EpisodeFrames.load(cfg, meta, meta.stats, training_keys(cfg))
     data = build_latent_dataset(policy.world_model, cfg, meta, meta.stats, "cpu", episode_frames=frames)
     optimizer, generator, losses = torch.optim.Adam(idm.parameters(), lr=lr), torch.Generator().manual_seed(seed), []
     idm.train()
@@ -154,7 +151,7 @@ def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest:
     return {"seed": seed, "phases": int(info["phases_completed"]), "success": bool(info["is_success"])}
 
 
-def offset_response(policy, post, pre, visited: list, latents: list[torch.Tensor], every: int = 10,
+def offset_response(policy, pre, post, visited: list, latents: list[torch.Tensor], every: int = 10,
                     offset_m: float = 0.015) -> float:
     """How much of a position correction the IDM commands: the expert's hand at step t (its TCP and the commanded
     TCP together) is moved `offset_m` along x or y, and IDM(z', z*_{t+1}) - IDM(z*_t, z*_{t+1}) in that axis is
@@ -244,7 +241,7 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
                             round(100 * float(np.linalg.norm(trace[t][1] - expert_trace[t][1])), 1))
     return {"seed": seed, "expert_phases": int(expert_info["phases_completed"]),
             "phases": int(info["phases_completed"]), "success": bool(info["is_success"]),
-            "deviation_cm": deviation, "offset_response": offset_response(policy, post, pre, visited, expert_latents)}
+            "deviation_cm": deviation, "offset_response": offset_response(policy, pre, post, visited, expert_latents)}
 
 
 def markdown(result: dict, info: dict) -> str:
@@ -330,14 +327,16 @@ def main() -> None:
               "randomness": args.randomness, "plan": args.plan, "max_steps": args.max_steps,
               "low_level": args.low_level, "inference": args.inference, "expert_offset": args.expert_offset,
               "subgoal_interval": policy.config.subgoal_interval}
+    meta = LeRobotDatasetMetadata("local/idm_tracking", root=args.dataset_root)
+    frames = EpisodeFrames.load(policy.config, meta, meta.stats, training_keys(policy.config))
     if args.refit_idm is not None:
         if policy.config.idm_lookahead == 1 or policy.config.idm_target != "step":
             raise SystemExit("--refit-idm refits a one-step-target IDM on k-step pairs: the checkpoint needs "
                              "idm_lookahead > 1 and idm_target='step'.")
         result["refit"] = {"label": args.refit_idm, "steps": args.refit_steps,
-                           "loss": refit_idm(policy, args.dataset_root, args.refit_idm, args.refit_steps)}
+                           "loss": refit_idm(policy, meta, frames, args.refit_idm, args.refit_steps)}
         print("refit:", json.dumps(result["refit"]), flush=True)
-    result["fit"], demo_latents = fit_on_dataset(policy, args.dataset_root)
+    result["fit"], demo_latents = fit_on_dataset(policy, meta, frames)
     nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
     print("fit:", json.dumps(result["fit"]), flush=True)
     result["tracking"] = []
