@@ -40,7 +40,7 @@ IDENTITY_ROTATION = (1.0, 0.0, 0.0, 0.0)  # the action's delta quaternion (w, x,
 # not the weights: overriding them needs no retraining.
 INFERENCE_SETTINGS = ("replan_interval", "subgoal_reached_distance", "plan_drift_distance", "segment_replan_interval",
                       "segment_clock", "idm_current_latent", "idm_target_offset", "ebm_guidance_scale", "cfg_scale",
-                      "ode_solver", "ode_steps")
+                      "ode_solver", "ode_steps", "held_start_noise")
 
 
 def tilt_and_yaw_deg(quat: np.ndarray) -> tuple[float, float]:

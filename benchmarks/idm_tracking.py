@@ -40,8 +40,15 @@ from closed_loop_probe import add_inference_overrides, load_policy, observation_
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now
 
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-from lerobot_hdflow.configuration_hdflow import VALID_IDM_LOOKAHEAD_LABELS
-from lerobot_hdflow.latent_dataset import EpisodeFrames, build_latent_dataset, episode_success_table, training_keys
+from lerobot_hdflow.configuration_hdflow import VALID_IDM_LOOKAHEAD_LABELS, VALID_IDM_TARGETS
+from lerobot_hdflow.inverse_dynamics import InverseDynamics
+from lerobot_hdflow.latent_dataset import (
+    EpisodeFrames,
+    LatentDataset,
+    build_latent_dataset,
+    episode_success_table,
+    training_keys,
+)
 from sim_envs.env import POSITION_SCALE, FrankaAssemblyEnv
 from sim_envs.experts import make_expert
 
@@ -74,25 +81,57 @@ def fit_on_dataset(policy, meta: LeRobotDatasetMetadata, frames: EpisodeFrames) 
             "recon_mse": {k: round(float(torch.stack(v).mean()), 4) for k, v in errors.items()}}, demo_latents
 
 
-def refit_idm(policy, meta: LeRobotDatasetMetadata, frames: EpisodeFrames, label: str, steps: int, lr: float = 1e-3,
+def refit_idm(policy, data: LatentDataset, label: str, steps: int, target: str = "step", lr: float = 1e-3,
               seed: int = 0) -> list[float]:
     """Refit the checkpoint's IDM head alone, as stage 2 does with idm_lookahead > 1 (same pairs, batch and episodes,
-    labels `label`), for `steps` Adam steps from its saved weights; returns the loss every 100 steps. The latent
-    dataset is the one stage 2 builds from the recording."""
-    cfg, idm = policy.config, policy.world_model.inverse_dynamics
-    data = build_latent_dataset(policy.world_model, cfg, meta, meta.stats, "cpu", episode_frames=frames)
+    labels `label`), for `steps` Adam steps; returns the loss every 100 steps. `data`: the latent dataset stage 2
+    builds from the recording. `target` "step" starts from the saved weights; "ahead" swaps in a fresh multi-step
+    head, IDM(z_t, z_{t+k}, k) as --policy.idm_target=ahead builds it, and makes the policy read its plans that way."""
+    cfg, wm = policy.config, policy.world_model
+    if target == "ahead":
+        torch.manual_seed(seed)
+        old = wm.inverse_dynamics
+        wm.inverse_dynamics = InverseDynamics(old.latent_dim, old.action_dim, cfg.idm_hidden_dim, cfg.idm_num_layers,
+                                              max_offset=cfg.idm_lookahead)
+        cfg.idm_target = "ahead"
+    idm, ahead = wm.inverse_dynamics, target == "ahead"
     optimizer, generator, losses = torch.optim.Adam(idm.parameters(), lr=lr), torch.Generator().manual_seed(seed), []
     idm.train()
     for step in range(steps):
         pairs = data.sample_lookahead_pairs(cfg.idm_lookahead_batch_size, cfg.idm_lookahead,
                                             cfg.idm_episodes == "successful", generator=generator, label=label)
-        loss = idm.squared_error(pairs["z_t"], pairs["z_target"], pairs["action"]).mean()
+        loss = idm.squared_error(pairs["z_t"], pairs["z_ahead" if ahead else "z_target"], pairs["action"],
+                                 pairs["offset"] if ahead else None).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         if step % 100 == 0:
             losses.append(round(loss.item(), 4))
     idm.eval()
+    return losses
+
+
+def train_low_level_more(policy, data: LatentDataset, steps: int, batch_size: int, lr: float = 1e-3,
+                         seed: int = 0) -> list[float]:
+    """Train the checkpoint's low level alone `steps` more Adam steps on stage 2's segments (its EMA, which the
+    policy plans with, updated after each as in stage 2); returns the mean loss over each 100 steps."""
+    net, to_planner, generator = policy.low_level, policy.planner_latents, torch.Generator().manual_seed(seed)
+    optimizer, losses, window = torch.optim.Adam(net.parameters(), lr=lr), [], []
+    torch.manual_seed(seed)
+    net.train().requires_grad_(True)
+    for _ in range(steps):
+        segments = {k: to_planner(v) for k, v in data.sample_segments(batch_size, generator=generator).items()}
+        loss = net.loss(segments["segment"], segments["z_start"], segments["z_end"])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if policy.planner_ema is not None:
+            policy.planner_ema.update({"low_level": net})
+        window.append(loss.item())
+        if len(window) == 100:
+            losses.append(round(float(np.mean(window)), 4))
+            window = []
+    net.eval().requires_grad_(False)
     return losses
 
 
@@ -152,22 +191,29 @@ def track_nearest(policy, pre, post, task, randomness, seed, max_steps, nearest:
 
 
 def offset_response(policy, pre, post, visited: list, latents: list[torch.Tensor], every: int = 10,
-                    offset_m: float = 0.015) -> float:
+                    offset_m: float = 0.015, k: int = 1) -> float:
     """How much of a position correction the IDM commands: the expert's hand at step t (its TCP and the commanded
     TCP together) is moved `offset_m` along x or y, and IDM(z', z*_{t+1}) - IDM(z*_t, z*_{t+1}) in that axis is
     divided by the action that undoes the move in one step (-offset_m / POSITION_SCALE). 1: the IDM steers back to
-    its target from there; 0: it ignores where its current state is. Median over every `every`-th step and both axes."""
-    ratios = []
+    its target from there; 0: it ignores where its current state is. A multi-step IDM (idm_target "ahead") is aimed
+    at z*_{t+k} k steps ahead instead and measured against the action that undoes the move over those k steps.
+    Median over every `every`-th step and both axes."""
+    ahead, idm, ratios = policy.config.idm_target == "ahead", policy.world_model.inverse_dynamics, []
+    k = k if ahead else 1
+
+    def aim(z, target):
+        return post(idm(z, target, k) if ahead else idm(z, target))[0]
+
     with torch.no_grad():
-        for t in range(0, len(latents) - 1, every):
+        for t in range(0, len(latents) - k, every):
             state, obs = visited[t]
-            base = post(policy.world_model.inverse_dynamics(latents[t], latents[t + 1]))[0]
+            base = aim(latents[t], latents[t + k])
             for axis in (0, 1):
                 moved = obs["agent_pos"].copy()
                 moved[[axis, COMMANDED_TCP + axis]] += offset_m
                 z_moved = policy.world_model.latent(filter_step(policy, pre, state, moved, obs["environment_state"]))
-                action = post(policy.world_model.inverse_dynamics(z_moved, latents[t + 1]))[0]
-                ratios.append(float(action[axis] - base[axis]) / (-offset_m / POSITION_SCALE))
+                action = aim(z_moved, latents[t + k])
+                ratios.append(float(action[axis] - base[axis]) / (-offset_m / (POSITION_SCALE * k)))
     return round(float(np.median(ratios)), 3)
 
 
@@ -206,6 +252,8 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
     low_level_net, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
     h, generator = policy.config.subgoal_interval, torch.Generator().manual_seed(seed)
 
+    ahead = policy.config.idm_target == "ahead"
+
     def next_latent(z, t):
         if plan == "expert":  # z + (z*_{t+k} - z) / k, k shortened where the expert's episode ends sooner
             k = max(1, min(expert_offset, last - t))
@@ -214,6 +262,9 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
         return to_planner.inverse(low_level_net.sample(to_planner(z), to_planner(subgoal), generator=generator))[:, 0]
 
     def idm_towards_expert(obs, z, t):
+        if ahead and plan == "expert":  # a multi-step IDM reads z*_{t+k} itself and k
+            k = max(1, min(expert_offset, last - t))
+            return post(policy.world_model.inverse_dynamics(z, expert_latents[min(t + k, last)], k)).numpy()[0]
         return post(policy.world_model.inverse_dynamics(z, next_latent(z, t))).numpy()[0]
 
     act, on_reset = idm_towards_expert, None
@@ -241,7 +292,9 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
                             round(100 * float(np.linalg.norm(trace[t][1] - expert_trace[t][1])), 1))
     return {"seed": seed, "expert_phases": int(expert_info["phases_completed"]),
             "phases": int(info["phases_completed"]), "success": bool(info["is_success"]),
-            "deviation_cm": deviation, "offset_response": offset_response(policy, pre, post, visited, expert_latents)}
+            "deviation_cm": deviation, "offset_response": offset_response(policy, pre, post, visited, expert_latents,
+                                                                    k=expert_offset if plan == "expert"
+                                                                    else policy.config.idm_target_offset)}
 
 
 def markdown(result: dict, info: dict) -> str:
@@ -250,8 +303,16 @@ def markdown(result: dict, info: dict) -> str:
                  f"{result['task']} / {result['randomness']}\n")
     if "refit" in result:
         refit = result["refit"]
+        head = ("the IDM head alone from the checkpoint's weights" if refit["target"] == "step" else
+                "a fresh multi-step IDM head, IDM(z_t, z_(t+k), k) (`--refit-target ahead`; the policy reads its "
+                "plans that way too)")
         lines.append(f"- IDM refit first (`--refit-idm {refit['label']}`): {refit['steps']} Adam steps (lr 1e-3) of "
-                     f"the IDM head alone from the checkpoint's weights; loss every 100 steps: {refit['loss']}\n")
+                     f"{head}; loss every 100 steps: {refit['loss']}\n")
+    if "low_level_more" in result:
+        more = result["low_level_more"]
+        lines.append(f"- low level trained {more['steps']} more Adam steps (lr 1e-3, batch {more['batch_size']}) alone "
+                     f"from the checkpoint's weights (`--train-low-level`), its EMA updated; mean loss per 100 steps: "
+                     f"{more['loss']}\n")
     lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
     lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
     if result["plan"] == "nearest":
@@ -264,8 +325,9 @@ def markdown(result: dict, info: dict) -> str:
                      "checkpoint's low level re-planned at every step, the IDM on its first latent.\n\n")
     if result["plan"] == "expert" and result["expert_offset"] > 1:
         k = result["expert_offset"]
-        lines.append(f"Oracle: the expert's latents, the IDM reading z_t + (z*_(t+{k}) - z_t) / {k} (as the recipe's "
-                     f"idm_target_offset reads its plans).\n\n")
+        reading = (f"z*_(t+{k}) itself and {k} (a multi-step IDM)" if result["idm_target"] == "ahead" else
+                   f"z_t + (z*_(t+{k}) - z_t) / {k} (as the recipe's idm_target_offset reads its plans)")
+        lines.append(f"Oracle: the expert's latents, the IDM reading {reading}.\n\n")
     if result["plan"] == "expert-subgoals-mpc":
         segments = ("the straight line from the current latent to the subgoal (--low-level line)"
                     if result["low_level"] == "line" else "the checkpoint's low level")
@@ -276,7 +338,10 @@ def markdown(result: dict, info: dict) -> str:
                      f"segments: {segments}; inference overrides: {overrides}.\n\n")
     lines.append("IDM offset response: the share of a 1.5 cm displacement of the expert's hand that the IDM, aimed at "
                  "the expert's next latent, commands back in one step (1: all of it, 0: none; median over every 10th "
-                 "step of the expert's episode, x and y).\n\n")
+                 "step of the expert's episode, x and y)"
+                 + (". This multi-step IDM is aimed at the expert's latent k steps ahead (k: the offset it reads) and "
+                    "measured against undoing the displacement over those k steps" if result["idm_target"] == "ahead"
+                    else "") + ".\n\n")
     lines.append("| seed | expert phases | IDM-tracking phases | success | EE / first-part deviation from the "
                  "expert at t (cm) | IDM offset response |\n| --- | --- | --- | --- | --- | --- |\n")
     for row in result["tracking"]:
@@ -308,7 +373,14 @@ def main() -> None:
                    help="first refit the checkpoint's IDM head alone for --refit-steps with these labels (as "
                         "--policy.idm_lookahead_label does in stage 2), from its saved weights: an A/B of the labels "
                         "on one checkpoint, without retraining the planners")
+    p.add_argument("--refit-target", choices=VALID_IDM_TARGETS, default="step",
+                   help="with --refit-idm: 'ahead' fits a fresh multi-step head, IDM(z_t, z_{t+k}, k), instead (as "
+                        "--policy.idm_target=ahead), on the checkpoint's frozen latents")
     p.add_argument("--refit-steps", type=int, default=2000)
+    p.add_argument("--train-low-level", type=int, default=0, metavar="STEPS",
+                   help="first train the checkpoint's low level alone this many more steps (lr 1e-3, its EMA updated): "
+                        "whether a better-fit low level is what the plans lack")
+    p.add_argument("--low-level-batch-size", type=int, default=32)
     add_inference_overrides(p)
     p.add_argument("--label", default="")
     args = p.parse_args()
@@ -317,8 +389,12 @@ def main() -> None:
                          "--plan expert-subgoals-mpc.")
     if args.expert_offset < 1 or (args.expert_offset > 1 and args.plan != "expert"):
         raise SystemExit(f"--expert-offset must be >= 1 and goes with --plan expert, got {args.expert_offset}.")
+    if args.refit_target != "step" and args.refit_idm is None:
+        raise SystemExit("--refit-target chooses the head --refit-idm fits: give --refit-idm first|mean too.")
     torch.manual_seed(0)
     policy, pre, post = load_policy(args.checkpoint, args.inference)
+    if args.train_low_level and not args.plan.startswith("expert-subgoals"):
+        raise SystemExit("--train-low-level changes the low level: it goes with --plan expert-subgoals[-mpc].")
     if args.plan.startswith("expert-subgoals") and not policy.planners_trained:
         raise SystemExit(f"--plan {args.plan} runs the checkpoint's low level: give a checkpoint after stage 2.")
     info = machine_info()
@@ -329,13 +405,21 @@ def main() -> None:
               "subgoal_interval": policy.config.subgoal_interval}
     meta = LeRobotDatasetMetadata("local/idm_tracking", root=args.dataset_root)
     frames = EpisodeFrames.load(policy.config, meta, meta.stats, training_keys(policy.config))
+    if args.refit_idm is not None or args.train_low_level:
+        data = build_latent_dataset(policy.world_model, policy.config, meta, meta.stats, "cpu", episode_frames=frames)
     if args.refit_idm is not None:
         if policy.config.idm_lookahead == 1 or policy.config.idm_target != "step":
             raise SystemExit("--refit-idm refits a one-step-target IDM on k-step pairs: the checkpoint needs "
                              "idm_lookahead > 1 and idm_target='step'.")
-        result["refit"] = {"label": args.refit_idm, "steps": args.refit_steps,
-                           "loss": refit_idm(policy, meta, frames, args.refit_idm, args.refit_steps)}
+        result["refit"] = {"label": args.refit_idm, "steps": args.refit_steps, "target": args.refit_target,
+                           "loss": refit_idm(policy, data, args.refit_idm, args.refit_steps, args.refit_target)}
         print("refit:", json.dumps(result["refit"]), flush=True)
+    if args.train_low_level:
+        result["low_level_more"] = {"steps": args.train_low_level, "batch_size": args.low_level_batch_size,
+                                    "loss": train_low_level_more(policy, data, args.train_low_level,
+                                                                 args.low_level_batch_size)}
+        print("low level:", json.dumps(result["low_level_more"]), flush=True)
+    result["idm_target"] = policy.config.idm_target
     result["fit"], demo_latents = fit_on_dataset(policy, meta, frames)
     nearest = NearestDemonstration(demo_latents) if args.plan == "nearest" else None
     print("fit:", json.dumps(result["fit"]), flush=True)

@@ -167,12 +167,15 @@ class HDFlowConfig(PreTrainedConfig):
     # A "step" target cannot tell a one-step move from the first step of a k-step path, whose first action may
     # differ (a back-off before a lift: benchmarks/results/closed_loop_trace.md, lamp).
     idm_target: str = "step"
-    # The refit's label for a "step" target: "first", the recorded a_t; "mean", the mean of a_t .. a_{t+k-1}, the
-    # action that repeated k times covers what the recorded k did. With "first" the target's step explains little of
-    # a_t beyond what z_t's context does, and the fitted IDM barely reacts to where its target is: moving the current
-    # state 1.5 cm off the target changed its command by about 4% of the correction. "mean" raises that to about 17%
-    # and tracks the expert's next latents better at lamp med, but worse read as the recipe reads its plans
-    # (idm_target_offset=10; benchmarks/results/idm_tracking.md, session 26), so it is off.
+    # The refit's label: "first", the recorded a_t; "mean", the mean of a_t .. a_{t+k-1}, the action that repeated k
+    # times covers what the recorded k did. With "first" the target explains little of a_t beyond what z_t's context
+    # does, and the fitted IDM barely reacts to where its target is: moving the current state 1.5 cm off the target
+    # changed its command by about 4% of the correction. "mean" raises that to about 17% with a "step" target and to
+    # about 60% (of the correction over the k steps) with idm_target="ahead", which then follows the expert's own
+    # latents read 2 steps ahead through 6 of lamp's 7 phases. Read 10 ahead it runs ahead of the expert's path (4
+    # cm off by step 10) and completes none, and 2 ahead the low level's segments are not precise enough yet: no
+    # phase in the MPC loop with the expert's subgoals (benchmarks/results/idm_tracking.md, sessions 26-27). So it
+    # is off.
     idm_lookahead_label: str = "first"
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
@@ -325,12 +328,11 @@ class HDFlowConfig(PreTrainedConfig):
                 f"got {self.idm_lookahead} and {self.idm_target_offset} "
                 f"(e.g. --policy.idm_lookahead={max(2, self.idm_target_offset)})."
             )
-        if self.idm_lookahead_label != "first" and (self.idm_lookahead == 1 or self.idm_target == "ahead"):
+        if self.idm_lookahead_label != "first" and self.idm_lookahead == 1:
             raise ValueError(
-                f"`idm_lookahead_label={self.idm_lookahead_label!r}` labels the stage-2 refit's targets one step "
-                f"towards a latent up to idm_lookahead steps ahead: it needs idm_lookahead > 1 and idm_target='step' (a "
-                f"multi-step IDM predicts the first action of its path), got idm_lookahead={self.idm_lookahead}, "
-                f"idm_target={self.idm_target!r}."
+                f"`idm_lookahead_label={self.idm_lookahead_label!r}` labels the stage-2 refit's targets towards a "
+                f"latent up to idm_lookahead steps ahead: it needs idm_lookahead > 1, got {self.idm_lookahead} "
+                f"(e.g. --policy.idm_lookahead=20)."
             )
         if self.idm_target_offset > self.subgoal_interval:
             raise ValueError(

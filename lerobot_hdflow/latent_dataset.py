@@ -17,7 +17,8 @@ planners then train on batches drawn from these latents:
 - **Energy pairs**: plans of successful episodes (positives) and of failed episodes (negatives).
 - **Manifold bank**: plans of successful episodes at random starts (fixed seed), for the projection.
 - **Lookahead pairs** (``idm_lookahead`` > 1): (z_t, z_t + (z_{t+k} - z_t) / k) labelled with the recorded
-  (normalised) action a_t, for refitting the inverse dynamics model.
+  (normalised) action a_t or the mean of a_t .. a_{t+k-1} (``idm_lookahead_label``), and (z_t, z_{t+k}, k) for a
+  multi-step one, for refitting the inverse dynamics model.
 - **Goals**: z_G of an episode is `world_model.encode_goal` of its goal observation: the
   ``observation.goal.*`` keys of its first frame when the dataset has them, else its final frame. The
   per-task goal latent (used at inference when the environment gives no goal observation) is the

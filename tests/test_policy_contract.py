@@ -125,7 +125,6 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"idm_target": "ahead", "idm_lookahead": 3, "idm_target_offset": 4}, ">= idm_target_offset"),
         ({"idm_lookahead_label": "last", "idm_lookahead": 3}, "idm_lookahead_label"),
         ({"idm_lookahead_label": "mean"}, "needs idm_lookahead > 1"),
-        ({"idm_lookahead_label": "mean", "idm_lookahead": 3, "idm_target": "ahead"}, "idm_target='step'"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -521,10 +520,11 @@ def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dat
     batches = training_batches(point_dataset, policy.config)
     train_steps(policy, pre, batches, 3)  # stage 1
     before = {n: p.clone() for n, p in policy.world_model.inverse_dynamics.named_parameters()}
-    sampled, read = [], []
+    sampled, read, labels = [], [], []
     original_pairs, original_error = LatentDataset.sample_lookahead_pairs, InverseDynamics.squared_error
 
     def pairs_spy(self, *args, **kwargs):
+        labels.append(kwargs["label"])
         sampled.append(original_pairs(self, *args, **kwargs))
         return sampled[-1]
 
@@ -540,6 +540,14 @@ def test_multi_step_idm_is_refit_on_and_reads_the_latent_k_ahead_and_k(point_dat
     for pairs, (z_target, offset) in zip(sampled, read, strict=True):
         assert z_target is pairs["z_ahead"] and offset is pairs["offset"]
     assert any(not torch.equal(before[n], p) for n, p in policy.world_model.inverse_dynamics.named_parameters())
+    # Mean labels go with it too (the one action that, held for k steps, covers the recorded k): accepted, used.
+    policy.config.idm_lookahead_label = "mean"
+    policy.config.__post_init__()
+    train_steps(policy, pre, batches, 1)
+    assert labels == ["first"] * 3 + ["mean"] and read[-1][0] is sampled[-1]["z_ahead"]
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert "(a multi-step IDM), up to 3 steps ahead, labelled with the mean action over those steps" in card
+    policy.config.idm_lookahead_label = "first"
     policy.eval()
     policy.reset()
     obs = pre(observation(point_dataset, batch_size=2))
