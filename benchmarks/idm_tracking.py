@@ -28,7 +28,8 @@ problems from planner problems. Results go to benchmarks/results/idm_tracking.md
 Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pretrained_model
            --dataset-root <dataset> [--plan expert|nearest|expert-subgoals|expert-subgoals-mpc]
            [--low-level learned|line] [--inference NAME=VALUE] [--expert-offset K] [--seeds 3] [--max-steps 400]
-           [--label text]
+           [--refit-idm first|mean [--refit-target step|ahead] [--refit-steps N]]
+           [--train-low-level N [--low-level-batch-size B]] [--label text]
 """
 
 import argparse
@@ -252,7 +253,7 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
     low_level_net, to_planner = policy.planning_networks()["low_level"], policy.planner_latents
     h, generator = policy.config.subgoal_interval, torch.Generator().manual_seed(seed)
 
-    ahead = policy.config.idm_target == "ahead"
+    ahead = policy.config.idm_target == "ahead"  # a multi-step IDM (--refit-target ahead, or the checkpoint's)
 
     def next_latent(z, t):
         if plan == "expert":  # z + (z*_{t+k} - z) / k, k shortened where the expert's episode ends sooner
