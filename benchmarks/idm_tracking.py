@@ -88,14 +88,14 @@ def refit_idm(policy, data: LatentDataset, label: str, steps: int, target: str =
     labels `label`), for `steps` Adam steps; returns the loss every 100 steps. `data`: the latent dataset stage 2
     builds from the recording. `target` "step" starts from the saved weights; "ahead" swaps in a fresh multi-step
     head, IDM(z_t, z_{t+k}, k) as --policy.idm_target=ahead builds it, and makes the policy read its plans that way."""
-    cfg, wm = policy.config, policy.world_model
-    if target == "ahead":
+    cfg, wm, ahead = policy.config, policy.world_model, target == "ahead"
+    if ahead:
         torch.manual_seed(seed)
         old = wm.inverse_dynamics
         wm.inverse_dynamics = InverseDynamics(old.latent_dim, old.action_dim, cfg.idm_hidden_dim, cfg.idm_num_layers,
                                               max_offset=cfg.idm_lookahead)
         cfg.idm_target = "ahead"
-    idm, ahead = wm.inverse_dynamics, target == "ahead"
+    idm = wm.inverse_dynamics
     optimizer, generator, losses = torch.optim.Adam(idm.parameters(), lr=lr), torch.Generator().manual_seed(seed), []
     idm.train()
     for step in range(steps):
@@ -203,7 +203,7 @@ def offset_response(policy, pre, post, visited: list, latents: list[torch.Tensor
     k = k if ahead else 1
 
     def aim(z, target):
-        return post(idm(z, target, k) if ahead else idm(z, target))[0]
+        return post(idm(z, target, k if ahead else None))[0]
 
     with torch.no_grad():
         for t in range(0, len(latents) - k, every):
@@ -255,17 +255,21 @@ def track(policy, pre, post, task, randomness, seed, max_steps, plan: str = "exp
 
     ahead = policy.config.idm_target == "ahead"  # a multi-step IDM (--refit-target ahead, or the checkpoint's)
 
+    def expert_ahead(t):
+        """z*_{t+k} and k, k shortened where the expert's episode ends sooner."""
+        k = max(1, min(expert_offset, last - t))
+        return expert_latents[min(t + k, last)], k
+
     def next_latent(z, t):
-        if plan == "expert":  # z + (z*_{t+k} - z) / k, k shortened where the expert's episode ends sooner
-            k = max(1, min(expert_offset, last - t))
-            return z + (expert_latents[min(t + k, last)] - z) / k
+        if plan == "expert":  # z + (z*_{t+k} - z) / k
+            target, k = expert_ahead(t)
+            return z + (target - z) / k
         subgoal = expert_latents[min((t // h + 1) * h, last)]
         return to_planner.inverse(low_level_net.sample(to_planner(z), to_planner(subgoal), generator=generator))[:, 0]
 
     def idm_towards_expert(obs, z, t):
         if ahead and plan == "expert":  # a multi-step IDM reads z*_{t+k} itself and k
-            k = max(1, min(expert_offset, last - t))
-            return post(policy.world_model.inverse_dynamics(z, expert_latents[min(t + k, last)], k)).numpy()[0]
+            return post(policy.world_model.inverse_dynamics(z, *expert_ahead(t))).numpy()[0]
         return post(policy.world_model.inverse_dynamics(z, next_latent(z, t))).numpy()[0]
 
     act, on_reset = idm_towards_expert, None
