@@ -1,6 +1,6 @@
 """Figures and the planning-time measurement of the success tables (benchmarks/success_table.py).
 
-- `success_bars`: success % by method and task/level, with 95% Wilson intervals;
+- `success_bars`: success % by method and task/level, with 95% Wilson intervals (or phases completed per episode);
 - `latency_vs_success`: the planner table's ms per planning step against success;
 - `planned_subgoals`: one HDFlow episode, its planned subgoals (decoded by the world model to the hand's and the first
   part's positions) against the path the hand and the part actually took;
@@ -34,32 +34,37 @@ def _rate_and_errors(row: dict) -> tuple[float, list[float]]:
     return rate, [rate - low, high - rate]
 
 
-def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: Path) -> Path:
+def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: Path, phases: bool = False) -> Path:
+    """Success % by method and cell with its 95% interval; `phases`: phases completed per episode instead (no
+    interval), which separates methods where none succeeds. Pooled training seeds: each seed's own value as a dot."""
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(cells) * len(methods) / 2), 4))
     width = 0.8 / len(methods)
-    any_seed_dots = False
+    any_seed_dots, highest = False, 1.0
     for i, m in enumerate(methods):
         ran = [j for j, c in enumerate(cells) if (m.name, *c) in by_key]  # --finished-only: gaps for the rest
-        stats = [_rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
+        stats = [(by_key[(m.name, *cells[j])]["phases"], [0.0, 0.0]) if phases
+                 else _rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
         x = np.array(ran) + (i - (len(methods) - 1) / 2) * width
-        errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
+        errors = None if phases else [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
         if ran:  # a method's colour is its place in the table, whichever methods have run
             ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label, color=f"C{i % 10}")
-        for xj, j in zip(x, ran):  # pooled training seeds: each seed's own rate as a dot on its bar
+        for xj, j in zip(x, ran):
             seeds = by_key[(m.name, *cells[j])].get("per_seed", [])
+            values = [done if phases else 100 * won / eps for _, won, eps, done in seeds]
+            highest = max([highest, by_key[(m.name, *cells[j])]["phases"], *values])
             if len(seeds) > 1:
-                ax.plot([xj] * len(seeds), [100 * won / eps for _, won, eps, _ in seeds], "k.", markersize=5,
+                ax.plot([xj] * len(seeds), values, "k.", markersize=5,
                         label="a training seed" if not any_seed_dots else None)
                 any_seed_dots = True
     ax.set_xticks(np.arange(len(cells)), [f"{t}\n{level}" for t, level in cells])
     ax.set_xlim(-0.5, len(cells) - 0.5)
-    ax.set_ylabel("success % (95% interval)")
-    ax.set_ylim(0, 100)
+    ax.set_ylabel("phases completed per episode" if phases else "success % (95% interval)")
+    ax.set_ylim(0, 1.25 * highest if phases else 100)
     counts = sorted({r["episodes"] for r in rows})
     n = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
-    ax.set_title(f"Success by method, {n} episodes per bar" + ("; dots: each training seed" if any_seed_dots else ""),
-                 fontsize=10)
+    ax.set_title(f"{'Phases completed' if phases else 'Success'} by method, {n} episodes per bar"
+                 + ("; dots: each training seed" if any_seed_dots else ""), fontsize=10)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

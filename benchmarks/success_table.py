@@ -45,7 +45,12 @@ below, scaled for a 2-core CPU like HDFlow's, and Diffusion Policy samples with 
 A cell whose checkpoint or evaluation exists under ``--out`` with the same command is reused, so an interrupted
 table resumes; one made by another command is an error (pass another --out), never overwritten. ``--finished-only``
 writes the table of what has finished so far (the rest "not run") without recording, training or evaluating: for
-a grid that takes days, or one still running.
+a grid that takes days, or one still running. ``--collected`` writes the cumulative table of every evaluation kept
+under ``--results-dir`` at the budget given (each training seed once, its halves pooled; reruns kept under another
+name are left out and listed) to ``<table>_collected.md``, its bars of success and of phases completed, and its own
+README block: the table over every session's runs, where each run's section shows only the runs it made.
+
+    python benchmarks/success_table.py main --collected --episodes 20
 """
 
 from __future__ import annotations
@@ -300,15 +305,82 @@ def execute(run: Run, env: dict) -> dict:
     progress(f"{run.task}/{run.level} {run.method.name} seed {run.seed}: evaluating")
     eval_s = run_logged(run.eval_cmd, run.info_path, run.eval_dir, run.eval_dir.parent / f"{run.eval_dir.name}.log",
                         env)
-    info = json.loads(run.info_path.read_text())
-    successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
-    phases = [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+    successes, phases, lerobot_eval_s = eval_outcomes([run.info_path])
     progress(f"{run.task}/{run.level} {run.method.name} seed {run.seed}: {sum(successes)} of {len(successes)} solved")
     return {"method": run.method.name, "label": run.method.label, "task": run.task, "level": run.level,
             "seed": run.seed, "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
-            "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": info["overall"]["eval_s"] / len(successes),
+            "train_s": train_s, "eval_s": eval_s, "eval_s_per_episode": lerobot_eval_s / len(successes),
             "train_command": shown(run.train_cmd), "eval_command": shown(run.eval_cmd),
             "eval_info": str(run.info_path), "checkpoint": str(run.checkpoint)}
+
+
+def eval_outcomes(infos: list[Path]) -> tuple[list[bool], list[float], float]:
+    """The episodes of lerobot-eval's eval_info files, in order: success of each, phases completed in each (the env
+    rewards each completed assembly phase with 1) and lerobot-eval's seconds in all."""
+    successes, phases, seconds = [], [], 0.0
+    for path in infos:
+        info = json.loads(path.read_text())
+        successes += [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
+        phases += [float(r) for task in info["per_task"] for r in task["metrics"]["sum_rewards"]]
+        seconds += info["overall"]["eval_s"]
+    return successes, phases, seconds
+
+
+# The name main() keeps a run's eval_info under: method, budget, training seed; episodes from env seed, episode limit.
+KEPT_NAME = re.compile(r"(?P<method>.+?)_steps(?P<steps>\d+)_bs(?P<batch>\d+)_seed(?P<seed>\d+)"
+                       r"_eval_ep(?P<episodes>\d+)_seed(?P<eval_seed>\d+)(?:_len(?P<length>\d+))?\.json")
+
+
+def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) -> tuple[tuple | None, str]:
+    """A kept eval_info file's (method, training seed, first env seed, episodes) when --collected counts it at this
+    budget, else None and why not."""
+    match = KEPT_NAME.fullmatch(path.name)
+    if match is None:
+        return None, "not named as a run's evaluation: a rerun or a variant kept beside one"
+    start, count = int(match["eval_seed"]), int(match["episodes"])
+    length = int(match["length"]) if match["length"] else None
+    if match["method"] not in methods:
+        return None, "not one of the table's methods"
+    if (int(match["steps"]), int(match["batch"]), length) != (args.steps, args.batch_size, args.episode_length):
+        return None, "another budget: steps, batch or episode limit"
+    if start < args.eval_seed or start + count > args.eval_seed + args.episodes:
+        return None, f"env seeds outside {args.eval_seed}-{args.eval_seed + args.episodes - 1}"
+    return (match["method"], int(match["seed"]), start, count), ""
+
+
+def collect_rows(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]
+                 ) -> tuple[list[dict], list[str], list[str]]:
+    """--collected: one row per method, cell and training seed from the eval_info files kept under
+    --results-dir/<table>/<task>_<level>/ by every run so far (a seed's evaluations of disjoint env-seed ranges
+    pooled: two halves of its episodes are one evaluation). Also each row's files and each other file with why it
+    was left out (an evaluation overlapping one already counted: the earlier env seeds and longer run count)."""
+    order = [m.name for m in methods]
+    rows, pooled, left_out = [], [], []
+    for task, level in cells:
+        folder = args.results_dir / args.table / f"{task}_{level}"
+        kept: dict[tuple[str, int], list[tuple[int, int, Path]]] = {}
+        for path in sorted(folder.glob("*.json")):
+            run, why = kept_evaluation(path, args, order)
+            if run is None:
+                left_out.append(f"`{path.relative_to(args.results_dir)}`: {why}")
+            else:
+                kept.setdefault(run[:2], []).append((*run[2:], path))
+        for (name, seed), evaluations in sorted(kept.items(), key=lambda item: (order.index(item[0][0]), item[0][1])):
+            counted, covered = [], args.eval_seed
+            for start, count, path in sorted(evaluations, key=lambda e: (e[0], -e[1])):
+                if start < covered:
+                    left_out.append(f"`{path.relative_to(args.results_dir)}`: overlaps the env seeds of one counted")
+                    continue
+                counted.append(path)
+                covered = start + count
+            successes, phases, seconds = eval_outcomes(counted)
+            label = next(m.label for m in methods if m.name == name)
+            rows.append({"method": name, "label": label, "task": task, "level": level, "seed": seed,
+                         "successes": sum(successes), "episodes": len(successes), "phases": statistics.fmean(phases),
+                         "eval_s_per_episode": seconds / len(successes)})
+            pooled.append(f"{label}, {task} {level}, seed {seed}: "
+                          + " + ".join(f"`{p.relative_to(args.results_dir)}`" for p in counted))
+    return rows, pooled, left_out
 
 
 def pool_seeds(rows: list[dict]) -> list[dict]:
@@ -458,6 +530,38 @@ def format_section(args: argparse.Namespace, rows: list[dict], methods: list[Met
     return text
 
 
+def write_collected(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]) -> list[dict]:
+    """--collected: the table of every evaluation kept so far at this budget (the cumulative table; each run's own
+    section stays in <table>.md), written to <table>_collected.md and its block in benchmarks/results/README.md,
+    with bars of success and of phases completed. Records, trains and evaluates nothing."""
+    run_rows, pooled, left_out = collect_rows(args, methods, cells)
+    if not run_rows:
+        raise SystemExit(f"--collected: no kept evaluation of these methods and cells at this budget under "
+                         f"{args.results_dir / args.table}")
+    import success_figures as figures  # noqa: PLC0415
+
+    rows, out = pool_seeds(run_rows), args.results_dir
+    plots = [figures.success_bars(rows, methods, cells, out / f"{args.table}_collected_success.png"),
+             figures.success_bars(rows, methods, cells, out / f"{args.table}_collected_phases.png", phases=True)]
+    text = header(f"Success table `{args.table}`: every run kept so far", machine_info(), command_line(), now())
+    text += (f"- collected from: the eval_info files under `{out.name}/{args.table}/` at {args.steps} lerobot-train "
+             f"steps, batch {args.batch_size}, episode limit {args.episode_length or 'the task default'}, env seeds "
+             f"{args.eval_seed}-{args.eval_seed + args.episodes - 1} (a training seed evaluated on fewer shows its "
+             f"count); nothing is trained or evaluated here\n"
+             f"- the runs come from several sessions, each on its own recording made with the harness's recorder "
+             f"settings: each run's section in `{out.name}/{args.table}.md` names its recording, commands, machine, "
+             f"code and date\n\n")
+    text += format_tables(rows, methods, cells, by_seed=True) + format_target(rows, methods, cells)
+    text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + "\n"
+    files = ("Evaluations counted:\n\n" + "".join(f"- {line}\n" for line in pooled)
+             + ("\nLeft out:\n\n" + "".join(f"- {line}\n" for line in left_out) if left_out else "") + "\n")
+    (out / f"{args.table}_collected.md").write_text(text + files)  # derived from the kept files: replaced each time
+    replace_readme_block(out.parent / "README.md", f"{args.table}-collected",
+                         text + f"Which files each cell counts: `{args.table}_collected.md`.\n\n", out.name)
+    print(text + files)
+    return run_rows
+
+
 def figure_path(results_dir: Path, table: str, cells: list[tuple[str, str]], date: str, kind: str) -> Path:
     """A section's figure, named after its table, cells and date (ISO, as in its header), so that no later section
     replaces the figures an earlier one shows."""
@@ -513,7 +617,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--finished-only", action="store_true",
                    help="only tabulate the runs that have finished (the rest: 'not run'); records, trains and "
                         "evaluates nothing")
+    p.add_argument("--collected", action="store_true",
+                   help="tabulate every evaluation kept under --results-dir at this budget (--steps, --batch-size, "
+                        "--eval-seed, --episodes), from every run so far: <table>_collected.md and its README block; "
+                        "records, trains and evaluates nothing")
     args = p.parse_args(argv)
+    if args.collected and args.finished_only:
+        raise SystemExit("--collected reads the kept evaluations, --finished-only the runs under --out: pass one")
     if min(args.steps, args.episodes, args.batch_size, args.parallel) < 1:
         raise SystemExit("--steps, --episodes, --batch-size and --parallel must be >= 1")
     if args.seed is not None:
@@ -533,6 +643,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     counts = [int(k) for k in args.subgoal_counts.split(",")]
     methods = resolve_methods(args.table, args.methods, counts)
     cells = parse_cells(args.cells) if args.cells else parse_cells(",".join(TABLES[args.table][1]))
+    if args.collected:
+        return write_collected(args, methods, cells)
     os.environ.setdefault("MUJOCO_GL", "egl")  # here too, so the header names the setting the runs get
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     started = now(), machine_info()  # the code and the load the runs start with

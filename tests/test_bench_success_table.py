@@ -262,3 +262,53 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     readme = (results.parent / "README.md").read_text()
     assert "<!-- success_table:main -->" in readme and "<!-- success_table:planner -->" in readme
     assert f"](success_table/{latency_plot})" in readme
+
+
+def keep_evaluation(folder: Path, name: str, successes: list[bool], phases: list[float]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    info = {"per_task": [{"metrics": {"successes": successes, "sum_rewards": phases}}],
+            "overall": {"eval_s": 10.0 * len(successes)}}
+    (folder / name).write_text(json.dumps(info))
+
+
+def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_left_out(tmp_path):
+    results = tmp_path / "results" / "success_table"
+    cell = results / "main" / "lamp_med"
+    # Seed 0 evaluated as two halves of env seeds 30000-30019, and once more on the first ten (an overlap).
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep10_seed30000.json", [True] + [False] * 9, [2.0] * 10)
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep10_seed30010.json", [False] * 10, [1.0] * 10)
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep5_seed30000.json", [True] * 5, [7.0] * 5)
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed1_eval_ep20_seed30000.json", [True] * 2 + [False] * 18, [3.0] * 20)
+    keep_evaluation(cell, "act_steps5000_bs32_seed0_eval_ep20_seed30000.json", [False] * 20, [0.0] * 20)
+    keep_evaluation(cell, "act_steps5000_bs32_seed1_eval_ep20_seed30000_session9.json", [True] * 20, [7.0] * 20)
+    keep_evaluation(cell, "act_steps2000_bs32_seed1_eval_ep20_seed30000.json", [True] * 20, [7.0] * 20)
+    keep_evaluation(cell, "act_steps5000_bs32_seed2_eval_ep20_seed30010.json", [True] * 20, [7.0] * 20)
+    args = success_table.parse_args(["main", "--collected", "--episodes", "20", "--methods", "hdflow,act",
+                                     "--cells", "lamp:med,one_leg:low", "--results-dir", str(results)])
+    methods = success_table.resolve_methods("main", "hdflow,act", [])
+    rows, counted, left_out = success_table.collect_rows(args, methods, [("lamp", "med"), ("one_leg", "low")])
+    assert [(r["method"], r["seed"], r["successes"], r["episodes"], r["phases"]) for r in rows] == [
+        ("hdflow", 0, 1, 20, 1.5), ("hdflow", 1, 2, 20, 3.0), ("act", 0, 0, 20, 0.0)]
+    assert counted[0].endswith("`main/lamp_med/hdflow_steps5000_bs32_seed0_eval_ep10_seed30000.json` + "
+                               "`main/lamp_med/hdflow_steps5000_bs32_seed0_eval_ep10_seed30010.json`")
+    reasons = {line.split("`")[1].split("/")[-1]: line.split(": ", 1)[1] for line in left_out}
+    assert reasons == {
+        "hdflow_steps5000_bs32_seed0_eval_ep5_seed30000.json": "overlaps the env seeds of one counted",
+        "act_steps5000_bs32_seed1_eval_ep20_seed30000_session9.json":
+            "not named as a run's evaluation: a rerun or a variant kept beside one",
+        "act_steps2000_bs32_seed1_eval_ep20_seed30000.json": "another budget: steps, batch or episode limit",
+        "act_steps5000_bs32_seed2_eval_ep20_seed30010.json": "env seeds outside 30000-30019"}
+    readme = results.parent / "README.md"
+    readme.write_text("# Results\n\n<!-- success_table:main -->\nlatest run\n<!-- /success_table:main -->\n")
+    success_table.main(["main", "--collected", "--episodes", "20", "--methods", "hdflow,act", "--cells", "lamp:med",
+                        "--results-dir", str(results)])
+    text = readme.read_text()
+    assert "latest run" in text and text.count("<!-- success_table:main-collected -->") == 1
+    assert "| HDFlow (ours) | 8 [3, 20] (3/40; seed 0: 1/20; seed 1: 2/20) |" in text
+    assert "| HDFlow (ours) | 2.25 (seed 0: 1.50; seed 1: 3.00) |" in text
+    assert "](success_table/main_collected_phases.png)" in text and (results / "main_collected_phases.png").is_file()
+    assert "Left out:" in (results / "main_collected.md").read_text()
+    with pytest.raises(SystemExit, match="no kept evaluation"):
+        success_table.main(["main", "--collected", "--cells", "one_leg:low", "--results-dir", str(results)])
+    with pytest.raises(SystemExit, match="pass one"):
+        success_table.parse_args(["main", "--collected", "--finished-only"])
