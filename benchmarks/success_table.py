@@ -70,6 +70,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now  # noqa: E402
@@ -331,9 +332,18 @@ KEPT_NAME = re.compile(r"(?P<method>.+?)_steps(?P<steps>\d+)_bs(?P<batch>\d+)_se
                        r"_eval_ep(?P<episodes>\d+)_seed(?P<eval_seed>\d+)(?:_len(?P<length>\d+))?\.json")
 
 
-def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) -> tuple[tuple | None, str]:
-    """A kept eval_info file's (method, training seed, first env seed, episodes) when --collected counts it at this
-    budget, else None and why not."""
+class KeptEvaluation(NamedTuple):
+    """A kept eval_info file: its run's method and training seed, and the env seeds start .. start + count - 1."""
+
+    method: str
+    seed: int
+    start: int
+    count: int
+    path: Path
+
+
+def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) -> tuple[KeptEvaluation | None, str]:
+    """A kept eval_info file's run when --collected counts it at this budget, else None and why not."""
     match = KEPT_NAME.fullmatch(path.name)
     if match is None:
         return None, "not named as a run's evaluation: a rerun or a variant kept beside one"
@@ -345,7 +355,7 @@ def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) ->
         return None, "another budget: steps, batch or episode limit"
     if start < args.eval_seed or start + count > args.eval_seed + args.episodes:
         return None, f"env seeds outside {args.eval_seed}-{args.eval_seed + args.episodes - 1}"
-    return (match["method"], int(match["seed"]), start, count), ""
+    return KeptEvaluation(match["method"], int(match["seed"]), start, count, path), ""
 
 
 def collect_rows(args: argparse.Namespace, methods: list[Method], cells: list[tuple[str, str]]
@@ -358,21 +368,22 @@ def collect_rows(args: argparse.Namespace, methods: list[Method], cells: list[tu
     rows, pooled, left_out = [], [], []
     for task, level in cells:
         folder = args.results_dir / args.table / f"{task}_{level}"
-        kept: dict[tuple[str, int], list[tuple[int, int, Path]]] = {}
+        kept: dict[tuple[str, int], list[KeptEvaluation]] = {}
         for path in sorted(folder.glob("*.json")):
             run, why = kept_evaluation(path, args, order)
             if run is None:
                 left_out.append(f"`{path.relative_to(args.results_dir)}`: {why}")
             else:
-                kept.setdefault(run[:2], []).append((*run[2:], path))
+                kept.setdefault((run.method, run.seed), []).append(run)
         for (name, seed), evaluations in sorted(kept.items(), key=lambda item: (order.index(item[0][0]), item[0][1])):
             counted, covered = [], args.eval_seed
-            for start, count, path in sorted(evaluations, key=lambda e: (e[0], -e[1])):
-                if start < covered:
-                    left_out.append(f"`{path.relative_to(args.results_dir)}`: overlaps the env seeds of one counted")
+            for run in sorted(evaluations, key=lambda e: (e.start, -e.count)):
+                if run.start < covered:
+                    left_out.append(f"`{run.path.relative_to(args.results_dir)}`: overlaps the env seeds of one "
+                                    "counted")
                     continue
-                counted.append(path)
-                covered = start + count
+                counted.append(run.path)
+                covered = run.start + run.count
             successes, phases, seconds = eval_outcomes(counted)
             label = next(m.label for m in methods if m.name == name)
             rows.append({"method": name, "label": label, "task": task, "level": level, "seed": seed,
