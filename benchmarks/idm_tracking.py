@@ -29,7 +29,7 @@ Usage: python benchmarks/idm_tracking.py --checkpoint <run>/checkpoints/last/pre
            --dataset-root <dataset> [--plan expert|nearest|expert-subgoals|expert-subgoals-mpc]
            [--low-level learned|line] [--inference NAME=VALUE] [--expert-offset K] [--seeds 3] [--max-steps 400]
            [--refit-idm first|mean [--refit-target step|ahead] [--refit-steps N]]
-           [--train-low-level N [--low-level-batch-size B]] [--label text]
+           [--train-low-level N [--low-level-batch-size B] [--low-level-from-scratch]] [--label text]
 """
 
 import argparse
@@ -50,6 +50,8 @@ from lerobot_hdflow.latent_dataset import (
     episode_success_table,
     training_keys,
 )
+from lerobot_hdflow.modeling_hdflow import make_low_level_planner
+from lerobot_hdflow.weight_average import WeightAverage
 from sim_envs.env import POSITION_SCALE, FrankaAssemblyEnv
 from sim_envs.experts import make_expert
 
@@ -113,12 +115,19 @@ def refit_idm(policy, data: LatentDataset, label: str, steps: int, target: str =
 
 
 def train_low_level_more(policy, data: LatentDataset, steps: int, batch_size: int, lr: float = 1e-3,
-                         seed: int = 0) -> list[float]:
+                         seed: int = 0, from_scratch: bool = False) -> list[float]:
     """Train the checkpoint's low level alone `steps` more Adam steps on stage 2's segments (its EMA, which the
-    policy plans with, updated after each as in stage 2); returns the mean loss over each 100 steps."""
+    policy plans with, updated after each as in stage 2); returns the mean loss over each 100 steps.
+    `from_scratch`: a freshly initialised low level with an EMA of its own instead, as stage 2 would train it at
+    this batch and number of steps (the checkpoint's world model, latents and other planners kept)."""
+    torch.manual_seed(seed)
+    if from_scratch:
+        policy.low_level = make_low_level_planner(policy.config, policy.low_level.latent_dim)
     net, to_planner, generator = policy.low_level, policy.planner_latents, torch.Generator().manual_seed(seed)
     optimizer, losses, window = torch.optim.Adam(net.parameters(), lr=lr), [], []
-    torch.manual_seed(seed)
+    ema = policy.planner_ema
+    if ema is not None and from_scratch:
+        ema = WeightAverage({"low_level": net}, policy.config.planner_ema_decay)
     net.train().requires_grad_(True)
     for _ in range(steps):
         segments = {k: to_planner(v) for k, v in data.sample_segments(batch_size, generator=generator).items()}
@@ -126,13 +135,15 @@ def train_low_level_more(policy, data: LatentDataset, steps: int, batch_size: in
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        if policy.planner_ema is not None:
-            policy.planner_ema.update({"low_level": net})
+        if ema is not None:
+            ema.update({"low_level": net})
         window.append(loss.item())
         if len(window) == 100:
             losses.append(round(float(np.mean(window)), 4))
             window = []
     net.eval().requires_grad_(False)
+    if ema is not None and ema is not policy.planner_ema:
+        policy.planner_ema.averaged["low_level"].load_state_dict(ema.averaged["low_level"].state_dict())
     return losses
 
 
@@ -315,9 +326,10 @@ def markdown(result: dict, info: dict) -> str:
                      f"{head}; loss every 100 steps: {refit['loss']}\n")
     if "low_level_more" in result:
         more = result["low_level_more"]
-        lines.append(f"- low level trained {more['steps']} more Adam steps (lr 1e-3, batch {more['batch_size']}) alone "
-                     f"from the checkpoint's weights (`--train-low-level`), its EMA updated; mean loss per 100 steps: "
-                     f"{more['loss']}\n")
+        start = ("from a fresh initialisation with an EMA of its own (`--low-level-from-scratch`)"
+                 if more.get("from_scratch") else "from the checkpoint's weights, its EMA updated")
+        lines.append(f"- low level trained {more['steps']} Adam steps (lr 1e-3, batch {more['batch_size']}) alone "
+                     f"{start} (`--train-low-level`); mean loss per 100 steps: {more['loss']}\n")
     lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
     lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
     if result["plan"] == "nearest":
@@ -386,6 +398,9 @@ def main() -> None:
                    help="first train the checkpoint's low level alone this many more steps (lr 1e-3, its EMA updated): "
                         "whether a better-fit low level is what the plans lack")
     p.add_argument("--low-level-batch-size", type=int, default=32)
+    p.add_argument("--low-level-from-scratch", action="store_true",
+                   help="with --train-low-level: a freshly initialised low level (and EMA) instead of the "
+                        "checkpoint's, as stage 2 would train it at that batch and number of steps")
     add_inference_overrides(p)
     p.add_argument("--label", default="")
     args = p.parse_args()
@@ -398,6 +413,8 @@ def main() -> None:
         raise SystemExit("--refit-target chooses the head --refit-idm fits: give --refit-idm first|mean too.")
     torch.manual_seed(0)
     policy, pre, post = load_policy(args.checkpoint, args.inference)
+    if args.low_level_from_scratch and not args.train_low_level:
+        raise SystemExit("--low-level-from-scratch re-initialises the low level that --train-low-level N trains.")
     if args.train_low_level and not args.plan.startswith("expert-subgoals"):
         raise SystemExit("--train-low-level changes the low level: it goes with --plan expert-subgoals[-mpc].")
     if args.plan.startswith("expert-subgoals") and not policy.planners_trained:
@@ -421,8 +438,10 @@ def main() -> None:
         print("refit:", json.dumps(result["refit"]), flush=True)
     if args.train_low_level:
         result["low_level_more"] = {"steps": args.train_low_level, "batch_size": args.low_level_batch_size,
+                                    "from_scratch": args.low_level_from_scratch,
                                     "loss": train_low_level_more(policy, data, args.train_low_level,
-                                                                 args.low_level_batch_size)}
+                                                                 args.low_level_batch_size,
+                                                                 from_scratch=args.low_level_from_scratch)}
         print("low level:", json.dumps(result["low_level_more"]), flush=True)
     result["idm_target"] = policy.config.idm_target
     result["fit"], demo_latents = fit_on_dataset(policy, meta, frames)
