@@ -328,8 +328,8 @@ def markdown(result: dict, info: dict) -> str:
         more = result["low_level_more"]
         start = ("from a fresh initialisation with an EMA of its own (`--low-level-from-scratch`)"
                  if more.get("from_scratch") else "from the checkpoint's weights, its EMA updated")
-        lines.append(f"- low level trained {more['steps']} Adam steps (lr 1e-3, batch {more['batch_size']}) alone "
-                     f"{start} (`--train-low-level`); mean loss per 100 steps: {more['loss']}\n")
+        lines.append(f"- low level trained alone (`--train-low-level`) {more['steps']} Adam steps (lr 1e-3, batch "
+                     f"{more['batch_size']}) {start}; mean loss per 100 steps: {more['loss']}\n")
     lines.append(f"- IDM R^2 per action dim (successful episodes of the dataset): {result['fit']['idm_r2']}\n")
     lines.append(f"- decoder MSE per feature (normalised units): {result['fit']['recon_mse']}\n\n")
     if result["plan"] == "nearest":
@@ -337,9 +337,10 @@ def markdown(result: dict, info: dict) -> str:
                      f"(episodes of up to {result['max_steps']} steps).\n\n| seed | phases | success |\n| --- | --- | --- |\n")
         lines += [f"| {row['seed']} | {row['phases']} | {row['success']} |\n" for row in result["tracking"]]
         return "".join(lines) + "\n"
+    low_level = "the low level trained above" if "low_level_more" in result else "the checkpoint's low level"
     if result["plan"] == "expert-subgoals":
-        lines.append(f"Oracle: the expert's latent every H = {result['subgoal_interval']} steps as the subgoal, the "
-                     "checkpoint's low level re-planned at every step, the IDM on its first latent.\n\n")
+        lines.append(f"Oracle: the expert's latent every H = {result['subgoal_interval']} steps as the subgoal, "
+                     f"{low_level} re-planned at every step, the IDM on its first latent.\n\n")
     if result["plan"] == "expert" and result["expert_offset"] > 1:
         k = result["expert_offset"]
         reading = (f"z*_(t+{k}) itself and {k} (a multi-step IDM)" if result["idm_target"] == "ahead" else
@@ -347,7 +348,7 @@ def markdown(result: dict, info: dict) -> str:
         lines.append(f"Oracle: the expert's latents, the IDM reading {reading}.\n\n")
     if result["plan"] == "expert-subgoals-mpc":
         segments = ("the straight line from the current latent to the subgoal (--low-level line)"
-                    if result["low_level"] == "line" else "the checkpoint's low level")
+                    if result["low_level"] == "line" else low_level)
         overrides = ", ".join(result["inference"]) or "none"
         lines.append("Oracle: the policy's own MPC loop (`select_action`) with the high level's subgoals replaced by "
                      f"the expert's latents H, 2H, ... steps after each planning step "
