@@ -28,6 +28,9 @@ def test_wilson_interval_matches_its_closed_forms():
     assert (low + high) / 2 == pytest.approx(0.5) and high - low == pytest.approx(
         2 * success_table.Z_95 * math.sqrt(0.25 / 50 + Z2 / (4 * 50**2)) / (1 + Z2 / 50))
     assert success_table.wilson_interval(9, 20) == pytest.approx((0.2582, 0.6579), abs=1e-4)
+    # Exactly, not approximately: a bound a hair inside the rate would be a negative error bar in the plots.
+    assert all(success_table.wilson_interval(0, n)[0] == 0.0 and success_table.wilson_interval(n, n)[1] == 1.0
+               for n in range(1, 101))
     with pytest.raises(ValueError):
         success_table.wilson_interval(3, 2)
 
