@@ -570,7 +570,7 @@ def write_collected(args: argparse.Namespace, methods: list[Method], cells: list
              + ("\nLeft out:\n\n" + "".join(f"- {line}\n" for line in left_out) if left_out else "") + "\n")
     (out / f"{args.table}_collected.md").write_text(text + files)  # derived from the kept files: replaced each time
     replace_readme_block(out.parent / "README.md", f"{args.table}-collected",
-                         text + f"Which files each cell counts: `{args.table}_collected.md`.\n\n", out.name)
+                         text + f"Which files each cell counts: `{out.name}/{args.table}_collected.md`.\n\n", out.name)
     print(text + files)
     return run_rows
 

@@ -311,6 +311,7 @@ def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_lef
     assert "| HDFlow (ours) | 2.25 (seed 0: 1.50; seed 1: 3.00) |" in text
     assert "](success_table/main_collected_phases.png)" in text and (results / "main_collected_phases.png").is_file()
     assert "Left out:" in (results / "main_collected.md").read_text()
+    assert "`success_table/main_collected.md`" in text  # named from the README's folder
     with pytest.raises(SystemExit, match="no kept evaluation"):
         success_table.main(["main", "--collected", "--cells", "one_leg:low", "--results-dir", str(results)])
     with pytest.raises(SystemExit, match="pass one"):
