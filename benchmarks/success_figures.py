@@ -40,19 +40,24 @@ def success_bars(rows: list[dict], methods, cells: list[tuple[str, str]], path: 
     by_key = {(r["method"], r["task"], r["level"]): r for r in rows}
     fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(cells) * len(methods) / 2), 4))
     width = 0.8 / len(methods)
-    any_seed_dots, highest = False, 1.0
+    any_seed_dots, highest = False, 1.0  # highest: the top of the phases axis
     for i, m in enumerate(methods):
         ran = [j for j, c in enumerate(cells) if (m.name, *c) in by_key]  # --finished-only: gaps for the rest
-        stats = [(by_key[(m.name, *cells[j])]["phases"], [0.0, 0.0]) if phases
-                 else _rate_and_errors(by_key[(m.name, *cells[j])]) for j in ran]
+        cell_rows = [by_key[(m.name, *cells[j])] for j in ran]
         x = np.array(ran) + (i - (len(methods) - 1) / 2) * width
-        errors = None if phases else [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
+        if phases:
+            heights, errors = [r["phases"] for r in cell_rows], None
+        else:
+            stats = [_rate_and_errors(r) for r in cell_rows]
+            heights = [s[0] for s in stats]
+            errors = [[s[1][0] for s in stats], [s[1][1] for s in stats]]  # below, above
         if ran:  # a method's colour is its place in the table, whichever methods have run
-            ax.bar(x, [s[0] for s in stats], width, yerr=errors, capsize=3, label=m.label, color=f"C{i % 10}")
-        for xj, j in zip(x, ran):
-            seeds = by_key[(m.name, *cells[j])].get("per_seed", [])
+            ax.bar(x, heights, width, yerr=errors, capsize=3, label=m.label, color=f"C{i % 10}")
+        for xj, row in zip(x, cell_rows):
+            seeds = row.get("per_seed", [])
             values = [done if phases else 100 * won / eps for _, won, eps, done in seeds]
-            highest = max([highest, by_key[(m.name, *cells[j])]["phases"], *values])
+            if phases:
+                highest = max([highest, row["phases"], *values])
             if len(seeds) > 1:
                 ax.plot([xj] * len(seeds), values, "k.", markersize=5,
                         label="a training seed" if not any_seed_dots else None)
