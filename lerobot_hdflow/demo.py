@@ -4,8 +4,8 @@ Every phase runs LeRobot's (or our recorder's) real command line in a subprocess
 shown as it goes, so the demo exercises exactly what a user would type. A recorded dataset is reused
 when it is already complete (never overwritten); each training run gets a fresh, timestamped folder.
 
-    python -m lerobot_hdflow.demo                 # defaults sized for about 20 minutes on 2 CPU cores
-    python -m lerobot_hdflow.demo --steps 6000    # a bigger budget trains longer
+    python -m lerobot_hdflow.demo                 # defaults: about 13 minutes on 2 CPU cores
+    python -m lerobot_hdflow.demo --steps 10000   # a bigger budget trains longer
 """
 
 from __future__ import annotations

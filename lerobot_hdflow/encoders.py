@@ -116,7 +116,7 @@ def load_dinov2(model_name_or_path: str) -> nn.Module:
             "< 1.0: `huggingface-cli download facebook/dinov2-small`; or another facebook/dinov2-* model) so "
             "they sit in the HF Hub cache, or pass the path of a "
             "directory saved with `save_pretrained` (containing config.json and the weights). Use "
-            f"rgb_backbone='cnn' to train without DINOv2. Original error: {err}"
+            f"--policy.vision_backbone=cnn to train without DINOv2. Original error: {err}"
         ) from err
 
 

@@ -72,7 +72,7 @@ def test_training_from_a_config_with_a_stored_backbone_still_loads_pretrained_we
 
 
 def test_training_from_scratch_without_the_weights_says_how_to_get_them(point_image_dataset, tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"hf download facebook/dinov2-small.*rgb_backbone='cnn'"):
+    with pytest.raises(FileNotFoundError, match=r"hf download facebook/dinov2-small.*--policy.vision_backbone=cnn"):
         dinov2_policy(point_image_dataset, tmp_path / "no_dinov2_here")
 
 
