@@ -442,8 +442,9 @@ class HDFlowPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ inference (MPC)
     def _observe(self, batch: Mapping[str, Tensor]) -> Tensor:
         """Filter the batch's observation into the RSSM state; returns the current latent (B, D)."""
-        obs = {k: batch[k] for k in self.config.world_model_input_features}
-        batch_size = self._batch_size(obs)
+        # Missing keys are left for the encoder's check, which names them and the keys it expects.
+        obs = {k: batch[k] for k in self.config.world_model_input_features if k in batch}
+        batch_size = self._batch_size(batch)
         if self._filter_state is None:
             self._filter_state = self.world_model.initial_state(batch_size)
         elif self._latent is not None and self._latent.shape[0] != batch_size:

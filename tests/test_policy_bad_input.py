@@ -72,8 +72,29 @@ def test_missing_observation_at_inference_is_reported(point_dataset):
     policy, pre, _, _ = make_tiny(point_dataset)
     obs = pre(observation(point_dataset))
     del obs["observation.environment_state"]
-    with pytest.raises((KeyError, ValueError), match=r"observation.environment_state"):
+    with pytest.raises(ValueError, match=r"missing features \['observation.environment_state'\]"):
         policy.select_action(obs)
+
+
+def test_nan_observation_at_inference_is_reported_with_its_key(point_dataset):
+    policy, pre, _, _ = make_tiny(point_dataset)
+    obs = pre(observation(point_dataset))
+    obs["observation.state"][0, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"observation.state.*NaN"):
+        policy.select_action(obs)
+
+
+def test_no_successful_episode_is_an_error(dataset_factory):
+    data = dataset_factory("all_failed", num_success=0, num_failed=3)
+    with pytest.raises(ValueError, match=r"no successful episode"):
+        make_tiny(data)
+
+
+def test_only_short_successes_are_an_error(dataset_factory):
+    # The one success has 4 frames; subgoal_interval 4 needs 5.
+    data = dataset_factory("short_success", num_success=1, num_failed=2, episode_length=[4, 12, 12])
+    with pytest.raises(ValueError, match=r"no successful episode \(of at least 5 frames"):
+        make_tiny(data)
 
 
 def test_only_short_failures_stop_the_energy_model_with_the_fix(dataset_factory):
