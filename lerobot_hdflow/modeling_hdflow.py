@@ -105,7 +105,8 @@ def make_high_level_planner(config: HDFlowConfig, latent_dim: int) -> HighLevelP
         **_schedule(config), cfg_dropout=config.cfg_dropout, cfg_scale=config.cfg_scale,
         ebm_scale=config.ebm_guidance_scale, projection_window=tuple(config.projection_window),
         projection_denoiser=config.projection_denoiser, projection_loss_source=config.projection_loss,
-        flow_ode_method=config.ode_solver, flow_ode_steps=config.ode_steps, prediction_type=config.prediction_type,
+        flow_ode_method=config.ode_solver, flow_ode_steps=config.ode_steps, flow_ode_rtol=config.ode_rtol,
+        flow_ode_atol=config.ode_atol, flow_ode_max_evals=config.ode_max_evals, prediction_type=config.prediction_type,
     )
 
 

@@ -583,3 +583,42 @@ def test_ablation_variants_train_and_act(point_dataset, variant):
     obs = pre(observation(point_dataset, batch_size=2))
     assert policy.select_action(obs).shape == (2, ACTION_DIM)
     assert policy._segment.shape[1] == policy.config.subgoal_interval
+
+
+def test_ode_tolerances_reach_both_flow_planners(point_dataset):
+    """hf's high level integrates its subgoal flow with the same dopri5 settings as the low level."""
+    policy, _, _, _ = make_tiny(point_dataset, variant="hf", ode_solver="dopri5", ode_rtol=0.02, ode_atol=0.003,
+                                ode_max_evals=77)
+    assert policy.high_level.flow_ode_tolerances == {"rtol": 0.02, "atol": 0.003, "max_evals": 77}
+    low = policy.low_level
+    assert (low.ode_rtol, low.ode_atol, low.ode_max_evals) == (0.02, 0.003, 77)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "guided", "projected"),
+    [({}, True, True), ({"use_ebm_guidance": False}, False, True), ({"use_manifold_projection": False}, True, False),
+     ({"variant": "hf"}, False, False)],
+    ids=["hdflow", "no-ebm", "no-projection", "hf"],
+)
+def test_planning_hands_the_energy_model_and_the_manifold_projection_to_the_high_level(point_dataset, monkeypatch,
+                                                                                      overrides, guided, projected):
+    """The ablation rows differ only through what _plan hands the subgoal sampler: check it at the policy level."""
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(point_dataset, **overrides)
+    train_steps(policy, pre, training_batches(point_dataset, policy.config), 4)
+    policy.eval()
+    nets = policy.planning_networks()
+    sampler = type(nets["high_level"])
+    calls = []
+    original = sampler.sample
+    monkeypatch.setattr(sampler, "sample", lambda self, *a, **kw: (calls.append(kw), original(self, *a, **kw))[1])
+    policy.reset()
+    policy.select_action(pre(observation(point_dataset)))
+    (kwargs,) = calls
+    assert (kwargs["energy_model"] is not None) == guided
+    if guided:
+        assert kwargs["energy_model"] is nets["energy_model"]
+        assert kwargs["ebm_scale"] == policy.config.ebm_guidance_scale
+    assert (kwargs["projector"] is not None) == projected
+    if projected:
+        assert kwargs["projector"] is policy.projector and policy.projector.num_sequences > 0
