@@ -57,6 +57,7 @@ def write_point_dataset(
     with_success_key: bool = True,
     with_goal_keys: bool = False,
     nan_state_at: int | None = None,
+    tasks: list[str] | None = None,
     seed: int = 0,
 ) -> TinyDataset:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -82,7 +83,8 @@ def write_point_dataset(
     rng = np.random.default_rng(seed)
     num_episodes = num_success + num_failed
     lengths = [episode_length] * num_episodes if isinstance(episode_length, int) else list(episode_length)
-    for episode, length in zip(range(num_episodes), lengths, strict=True):
+    tasks = tasks or [TASK] * num_episodes  # one task string per episode
+    for episode, length, task in zip(range(num_episodes), lengths, tasks, strict=True):
         success = episode < num_success
         pos = rng.uniform(-0.9, -0.3, size=2).astype(np.float32)
         vel = np.zeros(2, dtype=np.float32)
@@ -100,7 +102,7 @@ def write_point_dataset(
                 "observation.state": state,
                 "observation.environment_state": GOAL.copy(),
                 "action": action,
-                "task": TASK,
+                "task": task,
             }
             if with_goal_keys:
                 frame["observation.goal.state"] = np.array([*GOAL, 0.0, 0.0], dtype=np.float32)

@@ -1,6 +1,7 @@
 """HDFlowPolicy against LeRobot's policy contract, in process, on the tiny synthetic datasets."""
 
 import copy
+import logging
 import math
 
 import pytest
@@ -622,3 +623,28 @@ def test_planning_hands_the_energy_model_and_the_manifold_projection_to_the_high
     assert (kwargs["projector"] is not None) == projected
     if projected:
         assert kwargs["projector"] is policy.projector and policy.projector.num_sequences > 0
+
+
+def test_each_task_plans_towards_its_own_goal_and_an_unknown_one_is_an_error(dataset_factory):
+    tasks = ["push the point", "pull the point"]
+    data = dataset_factory("two_tasks", num_success=4, num_failed=2, tasks=tasks * 3)
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(data)
+    train_steps(policy, pre, training_batches(data, policy.config), 4)
+    policy.eval()
+    assert sorted(policy.config.goal_tasks) == sorted(tasks)
+    assert not torch.equal(policy.task_goals[0], policy.task_goals[1])
+    obs = pre({**observation(data, batch_size=2), "task": tasks[::-1]})
+    order = [policy.config.goal_tasks.index(t) for t in tasks[::-1]]
+    assert torch.equal(policy._goal_latent(obs, 2), policy.task_goals[order])
+    with pytest.raises(ValueError, match=r"Cannot pick a goal.*'stack the point'.*training tasks"):
+        policy.select_action(pre({**observation(data), "task": ["stack the point"]}))
+
+
+def test_an_unknown_task_with_one_training_task_warns_and_plans_towards_its_goal(point_dataset, trained, caplog):
+    policy, pre, _, _ = trained
+    obs = pre({**observation(point_dataset), "task": ["another task"]})
+    with caplog.at_level(logging.WARNING):
+        goal = policy._goal_latent(obs, 1)
+    assert "Task 'another task' is not one the policy was trained on" in caplog.text
+    assert torch.equal(goal, policy.task_goals[[0]])
