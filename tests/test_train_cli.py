@@ -5,6 +5,7 @@ Each run stays well under a minute on a 2-core machine: the sizes come from conf
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -74,7 +75,7 @@ def test_train_both_stages_with_the_loss_going_down(two_stage_run):
 
 def test_the_same_command_trains_the_same_weights(point_dataset, two_stage_run, tmp_path):
     """lerobot-train's --seed (its default here) fixes both stages bit for bit: a benchmark's training is
-    reproducible on one machine and install. Step 40's checkpoint, since a later test resumes that run."""
+    reproducible on one machine and install."""
     out = tmp_path / "again"
     run_train(point_dataset, out, *TWO_STAGE_FLAGS)
     first = load_file(checkpoint(two_stage_run[0], "000040") / "model.safetensors")
@@ -115,8 +116,10 @@ def test_planner_stage_on_a_stage_1_checkpoint_with_other_planner_shapes(point_d
     assert after.low_level.segment_length == 3 and after.projector.max_subgoals == 4
 
 
-def test_resume_continues_in_the_planner_stage(point_dataset, two_stage_run):
-    out = two_stage_run[0]
+def test_resume_continues_in_the_planner_stage(point_dataset, two_stage_run, tmp_path):
+    # On a copy (links kept): resuming moves the checkpoints/last link, which other tests read in the shared run.
+    out = tmp_path / "resumed"
+    shutil.copytree(two_stage_run[0], out, symlinks=True)
     config_path = checkpoint(out, "000020") / "train_config.json"
     output = run_train(point_dataset, out, f"--config_path={config_path}", "--resume=true", "--steps=25")
     assert set(logged_losses(output)) == {2}, output[-3000:]  # steps 21..25 come after the switch
