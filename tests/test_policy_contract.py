@@ -394,7 +394,7 @@ def test_save_and_load_round_trip_bit_exactly(point_dataset, trained, tmp_path):
     assert original.keys() == restored.keys()
     for key, value in original.items():
         assert torch.equal(value, restored[key]), key
-    assert loaded.config.goal_tasks == policy.config.goal_tasks
+    assert loaded.config == policy.config  # every setting: the sizes, the samplers, the goal tasks of stage 2
     assert int(loaded.training_step) == 6 and loaded.stage == 2
     obs = pre(observation(point_dataset))
     actions = []
