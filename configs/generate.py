@@ -29,7 +29,8 @@ import json
 from pathlib import Path
 
 from lerobot_hdflow.configuration_hdflow import PAPER_SUBGOAL_INTERVALS
-# The CPU config uses the demo's small networks; samplers, guidance and intervals stay at the paper's values.
+# The CPU config takes the demo's settings whole (small networks, H = 20, Euler steps, replanning); the paper's
+# configs keep HDFlowConfig's defaults but for the per-task H.
 from lerobot_hdflow.demo import CPU_POLICY_FLAGS as CPU_POLICY
 
 CONFIG_DIR = Path(__file__).resolve().parent

@@ -1,8 +1,9 @@
 """Configuration of the HDFlow policy (Hierarchical Diffusion-Flow planning, ICML 2026).
 
-Every default is the paper's value (Appendix "Implementation Details"); every loss weight and size is
-a field, so the paper's ablations are command-line flags (``--policy.variant=hd``,
-``--policy.use_ebm_guidance=false``, ...).
+Every default the paper states is the paper's value (Appendix "Implementation Details"); where the paper
+leaves a choice open, or a default departs from it, README.md's "Choices the paper leaves open" says which
+and why. Every loss weight and size is a field, so the paper's ablations are command-line flags
+(``--policy.variant=hd``, ``--policy.use_ebm_guidance=false``, ...).
 """
 
 from dataclasses import dataclass, field

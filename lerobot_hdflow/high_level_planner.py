@@ -181,8 +181,9 @@ class HighLevelPlanner(nn.Module):
                 loss, estimate = masked_mse(out, subgoals, subgoal_mask), out
             else:
                 loss, estimate = masked_mse(out, noise, subgoal_mask), tweedie_estimate(self.schedule, x_t, t, out)
-            # The Tweedie estimate amplifies eps errors by sqrt((1 - abar) / abar) (about 150 at
-            # t = T); weighting its projection residual by abar_t keeps each term O(1).
+            # Weighted by abar_t: at high noise the estimate is about the mean of many plans, which need
+            # not lie on the manifold (and an eps-prediction's Tweedie estimate amplifies its errors by
+            # sqrt((1 - abar) / abar), about 150 at t = T). README: the effective lambda_proj.
             weights = self.schedule.alphas_cumprod[t]
         else:
             u = torch.rand(b, device=device, generator=generator)

@@ -10,8 +10,9 @@ the ODE from u = 0 to 1 (dopri5 by default). Source tau_0 (paper-notes item 6):
   a standing-still segment transported into the demonstrated one).
 generator="diffusion" (the paper's hd ablation): DDPM (``prediction_type``: the noise or the clean
 segment, see diffusion.py), 100 respaced steps.
-Flat diffusion (fd ablation): the same class with generator="diffusion",
-segment_length = T_max, z_end = z_goal, and ``segment_mask`` marking each episode's real steps.
+Flat diffusion (fd ablation): the same class with generator="diffusion", segment_length = K * H
+(the plan length) and z_end = z_goal; an episode shorter than the plan is padded with its last latent
+(latent_dataset.py), so no mask is needed.
 No classifier-free guidance at this level (the paper uses it for the high level only).
 """
 

@@ -31,8 +31,9 @@ Readings of the paper this module follows (see /work/shared/reference/paper-note
   flows into the world model.
 - **Sampling.** In training mode z_t is sampled from the posterior; in eval mode (inference, latent
   dataset generation) it is the posterior mode, so latents are deterministic.
-- **`use_rssm=False`** (paper ablation "w/o RSSM, direct DINOv2 latents"): latents are the encoder
-  features e_t; no KL; reconstruction, IDM and contrastive losses are applied to e_t.
+- **`use_rssm=False`**: latents are the encoder features e_t; no KL; reconstruction, IDM and
+  contrastive losses are applied to e_t. Not the paper's "w/o RSSM" ablation, which plans on the raw,
+  untrained DINOv2 embeddings: here the encoders (and the projection after DINOv2) are trained.
 
 Batches follow LeRobot's layout: obs_seq key -> (B, T, ...), actions (B, T, A) with actions[:, t]
 taken at step t, pad_mask (B, T) True beyond the episode end (padding must be a suffix, as LeRobot
