@@ -25,9 +25,10 @@ from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mis
 
 # Small networks for a CPU run, and what a budget of a few thousand steps needs (each measured in benchmarks/results/):
 # - a larger step size than the paper's 1e-4 (tuned for 50k+ steps);
-# - no RSSM (the paper's "w/o RSSM" ablation: the latent embeds the current state observation): at this budget the
-#   RSSM's filtered belief drifts 3-5 cm by step 50 (closed_loop_probe.md) and the IDM cannot follow even the expert's
-#   own latents through it, while on the encoder's latent it completes the push and the grasp (idm_tracking.md);
+# - no RSSM (the latent is the trained encoders' embedding of the current state observation; the paper's "w/o RSSM"
+#   ablation plans on raw DINOv2 embeddings instead): at this budget the RSSM's filtered belief drifts 3-5 cm by
+#   step 50 (closed_loop_probe.md) and the IDM cannot follow even the expert's own latents through it, while on the
+#   encoder's latent it completes the push and the grasp (idm_tracking.md);
 # - an inverse dynamics model that shapes the latents (lambda_idm 1.0) and learns from successful episodes only (the
 #   noise bursts of failed ones make it command small random rotations that tilt the gripper; idm_tracking.md), refit
 #   in stage 2 on targets towards latents up to 20 steps ahead (idm_lookahead; the planned next latent is never

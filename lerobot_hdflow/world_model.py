@@ -263,7 +263,7 @@ class WorldModel(nn.Module):
     Args (paper defaults where the paper gives one; see the module docstring for the readings):
         feature_shapes: observation key -> shape ((D,) states, (3, H, W) RGB, (1, H, W) depth keys).
         action_dim: action width.
-        use_rssm: False plans directly on encoder features e_t (ablation).
+        use_rssm: False plans directly on the (trained) encoder features e_t.
         action_conditioned: h_{t+1} = f(h_t, z_t, a_t) instead of the paper's f(h_t, z_t).
         stoch_vars, stoch_classes, deter_dim: latent layout; latent_dim = deter + vars * classes.
         hidden_dim: width of RSSM, decoder and state-encoder MLPs.
