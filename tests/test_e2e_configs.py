@@ -45,29 +45,21 @@ def test_committed_file_matches_the_generator(name):
 
 @pytest.mark.parametrize("name", CONFIG_NAMES)
 def test_config_parses_with_lerobot_train(name, tmp_path):
-    from sim_envs.env import VALID_TASKS
-
     from lerobot_hdflow.configuration_hdflow import HDFlowConfig
     from sim_envs.lerobot_env_config import FrankaAssemblyEnvConfig
 
     path = CONFIG_DIR / f"{name}.json"
     raw = json.loads(path.read_text())
     task, obs_type = raw["env"]["task"], raw["env"]["obs_type"]
-    if task not in VALID_TASKS:
-        stripped = tmp_path / path.name
-        stripped.write_text(json.dumps({k: v for k, v in raw.items() if k != "env"}))
-        cfg = parse(stripped, tmp_path)
-        assert cfg.env is None
+    cfg = parse(path, tmp_path)
+    assert isinstance(cfg.env, FrankaAssemblyEnvConfig)
+    assert (cfg.env.task, cfg.env.randomness, cfg.env.obs_type) == (task, "low", obs_type)
+    assert cfg.env_eval_freq > 0 and cfg.eval.n_episodes >= cfg.eval.batch_size >= 1
+    cameras = {k for k in cfg.env.features_map.values() if k.startswith("observation.images.")}
+    if obs_type == "pixels_state":
+        assert cameras == {f"observation.images.{c}{d}" for c in ("front", "wrist") for d in ("", "_depth")}
     else:
-        cfg = parse(path, tmp_path)
-        assert isinstance(cfg.env, FrankaAssemblyEnvConfig)
-        assert (cfg.env.task, cfg.env.randomness, cfg.env.obs_type) == (task, "low", obs_type)
-        assert cfg.env_eval_freq > 0 and cfg.eval.n_episodes >= cfg.eval.batch_size >= 1
-        cameras = {k for k in cfg.env.features_map.values() if k.startswith("observation.images.")}
-        if obs_type == "pixels_state":
-            assert cameras == {f"observation.images.{c}{d}" for c in ("front", "wrist") for d in ("", "_depth")}
-        else:
-            assert not cameras
+        assert not cameras
     assert isinstance(cfg.policy, HDFlowConfig)
     assert cfg.policy.num_subgoals == 20
     assert cfg.policy.push_to_hub is False

@@ -16,22 +16,15 @@ from sim_envs.lerobot_env_config import FrankaAssemblyEnvConfig
 HOLD_ACTION = np.array([0, 0, 0, 1, 0, 0, 0, 0], dtype=np.float32)
 
 
-def _task_ids():
-    for task, gym_id in sim_envs.GYM_IDS.items():
-        marks = []
-        if task not in VALID_TASKS:
-            marks = [pytest.mark.skip(reason=f"task {task!r} is registered but not implemented yet (not in VALID_TASKS)")]
-        yield pytest.param(task, gym_id, marks=marks, id=task)
-
-
 def test_registered_ids():
+    assert set(sim_envs.GYM_IDS) == set(VALID_TASKS)  # every task the env config accepts has a gym id
     assert sim_envs.GYM_IDS["one_leg"] == "sim_envs/OneLeg-v0"
     assert sim_envs.GYM_IDS["lamp"] == "sim_envs/Lamp-v0"
     for gym_id in sim_envs.GYM_IDS.values():
         assert gym.spec(gym_id).entry_point == "sim_envs.env:FrankaAssemblyEnv"
 
 
-@pytest.mark.parametrize(("task", "gym_id"), list(_task_ids()))
+@pytest.mark.parametrize(("task", "gym_id"), list(sim_envs.GYM_IDS.items()), ids=list(sim_envs.GYM_IDS))
 def test_gym_make_and_check_env(task, gym_id):
     env = gym.make(gym_id, randomness="low", obs_type="state")
     try:
