@@ -19,7 +19,7 @@ and number of episodes, and writes to ``--results-dir`` (default benchmarks/resu
   ``one_leg_low_lamp_low_20261222T093044``), so that a later section never replaces the figures an earlier one
   shows: ``<table>_<cells>_<date>_success.png`` (bars with intervals); ``planner_<cells>_<date>_latency_vs_success.png``
   (planner table); ``main_<cells>_<date>_planned_subgoals.png`` (main table: one episode's planned subgoals against
-  the path taken, see planned_subgoals.py).
+  the path taken, see success_figures.planned_subgoals).
 
 Tables (methods and default cells; ``--methods`` and ``--cells`` choose others):
 
