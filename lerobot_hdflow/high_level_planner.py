@@ -40,10 +40,9 @@ from lerobot_hdflow.diffusion import (
 )
 from lerobot_hdflow.energy_model import EnergyModel
 from lerobot_hdflow.networks import Conditioning, SequenceDenoiser, masked_mse
-from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
+from lerobot_hdflow.ode_solvers import FLOW_TIME_SCALE, ODE_METHODS, integrate, rectified_flow_interpolation
 
 GENERATORS = ("diffusion", "flow")
-FLOW_TIME_SCALE = 1000.0  # flow time u in [0, 1] is embedded like a diffusion timestep in [0, 1000]
 
 
 def _energy_function(energy_model, subgoal_mask: Tensor | None, z_start: Tensor, z_goal: Tensor):

@@ -23,9 +23,8 @@ from torch import Tensor, nn
 
 from lerobot_hdflow.diffusion import PREDICTION_TYPES, DDPMSchedule, ddpm_reverse_loop, noise_from_prediction, q_sample
 from lerobot_hdflow.networks import SequenceDenoiser, masked_mse
-from lerobot_hdflow.ode_solvers import ODE_METHODS, integrate, rectified_flow_interpolation
+from lerobot_hdflow.ode_solvers import FLOW_TIME_SCALE, ODE_METHODS, integrate, rectified_flow_interpolation
 
-FLOW_TIME_SCALE = 1000.0  # flow time u in [0, 1] is embedded like a diffusion timestep in [0, 1000]
 LOW_LEVEL_GENERATORS = ("flow", "diffusion")
 FLOW_SOURCES = ("gaussian", "held_start")
 

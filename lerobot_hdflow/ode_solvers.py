@@ -16,6 +16,8 @@ from torch import Tensor
 VelocityFn = Callable[[Tensor, float], Tensor]
 
 ODE_METHODS = ("dopri5", "euler", "midpoint", "rk4")
+# The planners embed flow time u in [0, 1] like a diffusion timestep in [0, 1000] (one time embedding for both).
+FLOW_TIME_SCALE = 1000.0
 
 
 def rectified_flow_interpolation(source: Tensor, data: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
