@@ -13,6 +13,8 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_hdflow.diffusion import PREDICTION_TYPES
+from lerobot_hdflow.low_level_planner import FLOW_PREDICTIONS
+from lerobot_hdflow.ode_solvers import SAMPLE_PREDICTION_METHODS
 
 VALID_VARIANTS = ("hdflow", "hd", "hf", "fd")
 VALID_TRAINING_STAGES = ("both", "world_model", "planner")
@@ -230,6 +232,10 @@ class HDFlowConfig(PreTrainedConfig):
     # held_start, the literal reading, fits the demonstrations better: its segments' first latents decode 1.4 cm
     # (median) from the recorded TCP against 3.0 cm from a Gaussian source (benchmarks/results/planner_fit.md).
     low_level_source: str | None = None
+    # What the low level's rectified flow predicts: "velocity", the paper's v_theta (flow-matching loss), or "sample",
+    # the clean segment (its MSE, as the DDPM low level of hd predicts it), read as the velocity towards it by an
+    # ode_solver that never evaluates at u = 1 (euler or midpoint).
+    low_level_flow_prediction: str = "velocity"
     held_start_noise: float = 0.05
     # The planners and the energy model work on latents standardised per dimension with the static latent
     # dataset's statistics (latent_dataset.LatentStandardizer; the paper does not say); false: raw latents.
@@ -273,6 +279,7 @@ class HDFlowConfig(PreTrainedConfig):
             "ode_solver": (self.ode_solver, VALID_ODE_SOLVERS),
             "vision_backbone": (self.vision_backbone, VALID_VISION_BACKBONES),
             "low_level_source": (self.low_level_source, VALID_LOW_LEVEL_SOURCES),
+            "low_level_flow_prediction": (self.low_level_flow_prediction, FLOW_PREDICTIONS),
             "projection_loss": (self.projection_loss, VALID_PROJECTION_LOSSES),
             "idm_current_latent": (self.idm_current_latent, VALID_IDM_CURRENT_LATENTS),
             "projection_denoiser": (self.projection_denoiser, VALID_PROJECTION_DENOISERS),
@@ -402,6 +409,17 @@ class HDFlowConfig(PreTrainedConfig):
             raise ValueError(
                 "`low_level_source='held_start'` is a rectified-flow source; variant "
                 f"{self.variant!r} has a diffusion low level. Use low_level_source='gaussian'."
+            )
+        if self.low_level_flow_prediction != "velocity" and self.low_level_generator != "flow":
+            raise ValueError(
+                "`low_level_flow_prediction` is a rectified-flow option; variant "
+                f"{self.variant!r} has a diffusion low level, whose target `prediction_type` sets."
+            )
+        if self.low_level_flow_prediction == "sample" and self.ode_solver not in SAMPLE_PREDICTION_METHODS:
+            raise ValueError(
+                f"`low_level_flow_prediction='sample'` needs an ODE solver that never evaluates at u = 1 (where its "
+                f"velocity is 0 / 0): one of {SAMPLE_PREDICTION_METHODS}, not ode_solver={self.ode_solver!r}. Add "
+                "--policy.ode_solver=euler."
             )
         for name in ("subgoal_reached_distance", "plan_drift_distance"):
             value = getattr(self, name)

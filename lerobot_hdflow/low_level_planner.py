@@ -8,6 +8,9 @@ the ODE from u = 0 to 1 (dopri5 by default). Source tau_0 (paper-notes item 6):
   "gaussian": tau_0 ~ N(0, I) (standard rectified flow);
   "held_start": tau_0 = z_{k-1} repeated H times + held_start_noise * N(0, I) (the literal reading:
   a standing-still segment transported into the demonstrated one).
+The network predicts (``flow_prediction``) the velocity tau_1 - tau_0 (the paper's v_theta, trained by the
+flow-matching MSE) or the clean segment tau_1 itself ("sample", trained by its MSE, as the DDPM low level's
+"sample" prediction is), read as the velocity (tau_1_hat - tau_u) / (1 - u) by the ODE solver.
 generator="diffusion" (the paper's hd ablation): DDPM (``prediction_type``: the noise or the clean
 segment, see diffusion.py), 100 respaced steps.
 Flat diffusion (fd ablation): the same class with generator="diffusion", segment_length = K * H
@@ -23,10 +26,14 @@ from torch import Tensor, nn
 
 from lerobot_hdflow.diffusion import PREDICTION_TYPES, DDPMSchedule, ddpm_reverse_loop, noise_from_prediction, q_sample
 from lerobot_hdflow.networks import SequenceDenoiser, masked_mse
-from lerobot_hdflow.ode_solvers import FLOW_TIME_SCALE, ODE_METHODS, integrate, rectified_flow_interpolation
+from lerobot_hdflow.ode_solvers import (
+    FLOW_TIME_SCALE, ODE_METHODS, SAMPLE_PREDICTION_METHODS, integrate, rectified_flow_interpolation,
+    velocity_towards_sample,
+)
 
 LOW_LEVEL_GENERATORS = ("flow", "diffusion")
 FLOW_SOURCES = ("gaussian", "held_start")
+FLOW_PREDICTIONS = ("velocity", "sample")
 
 
 def retime_segment(z_start: Tensor, segment: Tensor, remaining: Tensor) -> Tensor:
@@ -71,6 +78,7 @@ class LowLevelPlanner(nn.Module):
         beta_start: float = 1e-4,
         beta_end: float = 2e-2,
         prediction_type: str = "epsilon",
+        flow_prediction: str = "velocity",
     ):
         super().__init__()
         if prediction_type not in PREDICTION_TYPES:
@@ -81,6 +89,14 @@ class LowLevelPlanner(nn.Module):
             raise ValueError(f"Unknown ODE method {ode_method!r}; choose one of {ODE_METHODS}.")
         if source not in FLOW_SOURCES:
             raise ValueError(f"Unknown flow source {source!r}; choose one of {FLOW_SOURCES}.")
+        if flow_prediction not in FLOW_PREDICTIONS:
+            raise ValueError(f"flow_prediction must be one of {FLOW_PREDICTIONS}, got {flow_prediction!r}.")
+        if generator == "diffusion" and flow_prediction != "velocity":
+            raise ValueError("flow_prediction is a rectified-flow option; a DDPM low level predicts what "
+                             "prediction_type says.")
+        if generator == "flow" and flow_prediction == "sample" and ode_method not in SAMPLE_PREDICTION_METHODS:
+            raise ValueError(f"flow_prediction='sample' integrates with one of {SAMPLE_PREDICTION_METHODS}, not "
+                             f"{ode_method!r}: its velocity (x_1_hat - x_u) / (1 - u) is 0 / 0 at u = 1.")
         if generator == "diffusion" and source != "gaussian":
             raise ValueError("source='held_start' is a rectified-flow option; DDPM always starts from N(0, I).")
         if held_start_noise < 0:
@@ -96,6 +112,7 @@ class LowLevelPlanner(nn.Module):
         self.source = source
         self.held_start_noise = held_start_noise
         self.prediction_type = prediction_type  # of the DDPM (diffusion) generator only
+        self.flow_prediction = flow_prediction  # of the rectified-flow generator only
         self.denoiser = SequenceDenoiser(
             latent_dim, segment_length, 2, hidden_dim, num_layers, num_heads, mlp_ratio, dropout
         )
@@ -126,7 +143,8 @@ class LowLevelPlanner(nn.Module):
         segment_mask: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """L_LL: flow-matching velocity MSE (flow) or noise MSE (diffusion) over valid steps."""
+        """L_LL over valid steps: the MSE of what the network predicts (flow: the velocity or the clean segment;
+        diffusion: the noise or the clean segment)."""
         if tuple(segment.shape[1:]) != (self.segment_length, self.latent_dim):
             raise ValueError(
                 f"segment must be (B, {self.segment_length}, {self.latent_dim}), got {tuple(segment.shape)}."
@@ -136,8 +154,9 @@ class LowLevelPlanner(nn.Module):
         context = torch.stack([z_start, z_end], dim=1)
         if self.generator == "flow":
             u = torch.rand(b, device=device, generator=generator)
-            x_u, target = rectified_flow_interpolation(self._source(z_start, generator), segment, u)
+            x_u, path_velocity = rectified_flow_interpolation(self._source(z_start, generator), segment, u)
             pred = self.denoiser(x_u, u * FLOW_TIME_SCALE, context, segment_mask)
+            target = segment if self.flow_prediction == "sample" else path_velocity
         else:
             t = self.schedule.sample_timesteps(b, device, generator)
             noise = torch.randn(segment.shape, device=device, dtype=segment.dtype, generator=generator)
@@ -165,7 +184,8 @@ class LowLevelPlanner(nn.Module):
             def velocity(x_u: Tensor, u: float) -> Tensor:
                 ts = torch.full((b,), u * FLOW_TIME_SCALE, device=x_u.device)
                 conditioning = self.denoiser.condition(timestep=ts, encoded=encoded)
-                return self.denoiser(x_u, mask=segment_mask, conditioning=conditioning)
+                prediction = self.denoiser(x_u, mask=segment_mask, conditioning=conditioning)
+                return velocity_towards_sample(x_u, prediction, u) if self.flow_prediction == "sample" else prediction
 
             out = integrate(
                 velocity, x, self.ode_method, self.ode_steps,

@@ -117,7 +117,8 @@ def make_low_level_planner(config: HDFlowConfig, latent_dim: int) -> LowLevelPla
         latent_dim, length, generator=config.low_level_generator, **_transformer_sizes(config),
         ode_method=config.ode_solver, ode_steps=config.ode_steps, ode_rtol=config.ode_rtol,
         ode_atol=config.ode_atol, ode_max_evals=config.ode_max_evals, source=config.low_level_source,
-        held_start_noise=config.held_start_noise, prediction_type=config.prediction_type, **_schedule(config),
+        held_start_noise=config.held_start_noise, prediction_type=config.prediction_type,
+        flow_prediction=config.low_level_flow_prediction, **_schedule(config),
     )
 
 

@@ -16,6 +16,7 @@ from torch import Tensor
 VelocityFn = Callable[[Tensor, float], Tensor]
 
 ODE_METHODS = ("dopri5", "euler", "midpoint", "rk4")
+SAMPLE_PREDICTION_METHODS = ("euler", "midpoint")  # rk4's and dopri5's last stage evaluates at the end time
 # The planners embed flow time u in [0, 1] like a diffusion timestep in [0, 1000] (one time embedding for both).
 FLOW_TIME_SCALE = 1000.0
 
@@ -24,6 +25,19 @@ def rectified_flow_interpolation(source: Tensor, data: Tensor, u: Tensor) -> tup
     """Straight path x_u = (1 - u) x_0 + u x_1 at per-sample times u (B,), and its velocity x_1 - x_0."""
     u = u.to(data.dtype).reshape(-1, *([1] * (data.dim() - 1)))
     return (1.0 - u) * source + u * data, data - source
+
+
+def velocity_towards_sample(x_u: Tensor, sample: Tensor, u: float) -> Tensor:
+    """The straight path's velocity at (x_u, u) when the network predicts the path's end x_1 ("sample").
+
+    On the path x_u = (1 - u) x_0 + u x_1 the velocity x_1 - x_0 is (x_1 - x_u) / (1 - u): an Euler step of any
+    size that ends at u = 1 lands on the prediction itself. At u = 1 the quotient is 0 / 0, so only solvers that
+    never evaluate there (SAMPLE_PREDICTION_METHODS) can integrate it.
+    """
+    if u >= 1.0:
+        raise ValueError(f"A sample prediction gives no velocity at u = {u} >= 1; integrate it with one of "
+                         f"{SAMPLE_PREDICTION_METHODS}.")
+    return (sample - x_u) / (1.0 - u)
 
 
 def _check_steps(num_steps: int) -> None:

@@ -12,6 +12,7 @@ from lerobot_hdflow.ode_solvers import (
     midpoint,
     rectified_flow_interpolation,
     rk4,
+    velocity_towards_sample,
 )
 
 FIXED = {"euler": euler, "midpoint": midpoint, "rk4": rk4}
@@ -110,3 +111,18 @@ def test_rectified_flow_interpolation():
     x_u, v = rectified_flow_interpolation(src, data, torch.tensor([0.25, 1.0]))
     assert torch.allclose(x_u[0], torch.full((3, 1), 0.25)) and torch.allclose(x_u[1], data[1])
     assert torch.equal(v, data - src)
+
+
+def test_velocity_towards_sample_is_the_paths_velocity_and_lands_on_the_sample():
+    g = torch.Generator().manual_seed(0)
+    src, data = torch.randn(2, 3, 4, generator=g), torch.randn(2, 3, 4, generator=g)
+    for u in (0.0, 0.3, 0.9):
+        x_u, v = rectified_flow_interpolation(src, data, torch.full((2,), u))
+        assert torch.allclose(velocity_towards_sample(x_u, data, u), v, atol=1e-5)
+    # A fixed prediction: the solvers that never evaluate at u = 1 end on it (Euler exactly in any number of steps).
+    for method, steps in (("euler", 1), ("euler", 4), ("midpoint", 3)):
+        out = integrate(lambda x, u: velocity_towards_sample(x, data, u), src, method=method, num_steps=steps)
+        assert torch.allclose(out, data, atol=1e-5), method
+    for method in ("rk4", "dopri5"):
+        with pytest.raises(ValueError, match="no velocity at u = 1"):
+            integrate(lambda x, u: velocity_towards_sample(x, data, u), src, method=method, num_steps=2)

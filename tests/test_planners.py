@@ -212,6 +212,9 @@ class ConstantDenoiser(torch.nn.Module):
         super().__init__()
         self.inner, self.value = inner, value
 
+    def encode_context(self, *args, **kwargs):
+        return self.inner.encode_context(*args, **kwargs)
+
     def condition(self, *args, **kwargs):
         return self.inner.condition(*args, **kwargs)
 
@@ -254,6 +257,29 @@ def test_low_level_ddpm_with_sample_prediction_regresses_and_samples_the_segment
     ll.denoiser = ConstantDenoiser(ll.denoiser, segment)
     assert ll.loss(segment.expand(3, -1, -1), zs, ze).item() == pytest.approx(0.0, abs=1e-10)
     assert torch.allclose(ll.sample(zs, ze, generator=torch.Generator().manual_seed(6)), segment.expand(3, -1, -1), atol=1e-4)
+
+
+def test_low_level_flow_with_sample_prediction_regresses_and_samples_the_segment():
+    """flow_prediction="sample": the loss regresses the clean segment, and a network that predicts one segment
+    everywhere makes the ODE land on it (from either source, in the recipe's 4 Euler steps)."""
+    zs, ze = _context()
+    segment = torch.randn(1, 6, D, generator=torch.Generator().manual_seed(5))
+    for source in ("gaussian", "held_start"):
+        ll = LowLevelPlanner(D, 6, num_layers=1, num_heads=2, hidden_dim=32, ode_method="euler", ode_steps=4,
+                             source=source, flow_prediction="sample")
+        ll.denoiser = ConstantDenoiser(ll.denoiser, segment)
+        assert ll.loss(segment.expand(3, -1, -1), zs, ze).item() == pytest.approx(0.0, abs=1e-10)
+        assert torch.allclose(ll.sample(zs, ze, generator=torch.Generator().manual_seed(6)), segment.expand(3, -1, -1),
+                              atol=1e-5)
+    velocity_ll = LowLevelPlanner(D, 6, num_layers=1, num_heads=2, hidden_dim=32)  # the same output read as a velocity
+    velocity_ll.denoiser = ConstantDenoiser(velocity_ll.denoiser, segment)
+    assert velocity_ll.loss(segment.expand(3, -1, -1), zs, ze).item() > 0.5
+    with pytest.raises(ValueError, match="flow_prediction"):
+        LowLevelPlanner(D, 6, ode_method="euler", flow_prediction="epsilon")
+    with pytest.raises(ValueError, match="rectified-flow option"):
+        LowLevelPlanner(D, 6, generator="diffusion", ode_method="euler", flow_prediction="sample")
+    with pytest.raises(ValueError, match="0 / 0 at u = 1"):
+        LowLevelPlanner(D, 6, flow_prediction="sample")  # the default dopri5
 
 
 def _mixture(n, g):
