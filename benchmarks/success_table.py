@@ -113,6 +113,14 @@ def difference_interval(successes: int, n: int, other_successes: int, other_n: i
     return (p - q, p - q - math.hypot(p - low, other_high - q), p - q + math.hypot(high - p, q - other_low))
 
 
+def paired_sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact p for `wins` episodes solved by one policy only against `losses` solved by the other only, on
+    the same env seeds (McNemar's exact test): with no difference each such episode goes either way with chance 1/2.
+    Episodes both or neither solve say nothing about the difference, so they do not enter."""
+    n, k = wins + losses, min(wins, losses)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+
+
 @dataclass(frozen=True)
 class Method:
     """A row of a table: how lerobot-train is told to build the policy."""

@@ -1,0 +1,74 @@
+"""Two policies' lerobot-eval episodes compared pair by pair: the same env seeds, and checkpoints that share what one
+training seed trains (e.g. HDFlow and HD at one seed share the world model, high level and energy model bit for bit
+and differ in the low level). Episode i of both files must be the same env seed: the same --seed, --eval.n_episodes
+and --eval.batch_size. Pairing removes the spread that env seeds and the shared parts add, which independent
+counts (Fisher's test, `success_table.difference_interval`) keep.
+
+Appends one section to a results file: per pair of eval_info files the episodes each solves, those only one of them
+solves, McNemar's exact p (`success_table.paired_sign_test`) and the mean paired difference in phases completed;
+then all pairs pooled.
+
+    python benchmarks/paired_episodes.py --names recipe HD \\
+        --pair "seed 0" recipe_seed0.json hd_seed0.json --pair "seed 1" recipe_seed1.json hd_seed1.json \\
+        --title "one_leg low: the recipe against HD" --results benchmarks/results/paired_episodes.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sim_bench_utils import RESULTS_DIR, append_result, command_line, header, machine_info, now  # noqa: E402
+from success_table import eval_outcomes, paired_sign_test  # noqa: E402
+
+
+def paired_row(label: str, first: Path, second: Path) -> dict:
+    """One pair of eval_info files: each episode's success and phases, side by side."""
+    (a, a_phases, _), (b, b_phases, _) = eval_outcomes([first]), eval_outcomes([second])
+    if len(a) != len(b):
+        raise SystemExit(f"{label}: {first} has {len(a)} episodes and {second} {len(b)}; paired files need the same "
+                         "env seeds (the same lerobot-eval --seed, --eval.n_episodes and --eval.batch_size).")
+    return {"label": label, "episodes": len(a), "first": sum(a), "second": sum(b),
+            "both": sum(x and y for x, y in zip(a, b)), "first_only": sum(x and not y for x, y in zip(a, b)),
+            "second_only": sum(y and not x for x, y in zip(a, b)),
+            "phase_difference": sum(x - y for x, y in zip(a_phases, b_phases))}
+
+
+def pooled(rows: list[dict]) -> dict:
+    keys = ("episodes", "first", "second", "both", "first_only", "second_only", "phase_difference")
+    return {"label": "**pooled**", **{k: sum(r[k] for r in rows) for k in keys}}
+
+
+def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[str, dict]) -> str:
+    first, second = args.names
+    text = header(f"Paired episodes: {args.title}", started[1], command_line(), started[0])
+    text += (f"| pair | {first} solves | {second} solves | both | {first} only | {second} only | exact p (McNemar) "
+             f"| phases, {first} - {second} |\n" + "| --- " * 8 + "|\n")
+    for r in [*rows, pooled(rows)] if len(rows) > 1 else rows:
+        n = r["episodes"]
+        text += (f"| {r['label']} | {r['first']}/{n} | {r['second']}/{n} | {r['both']} | {r['first_only']} "
+                 f"| {r['second_only']} | {paired_sign_test(r['first_only'], r['second_only']):.3f} "
+                 f"| {r['phase_difference'] / n:+.2f} |\n")
+    text += ("\nEpisodes solved by one policy only decide the test; phases: the mean over episodes of the paired "
+             "difference in phases completed. Files:\n\n")
+    text += "".join(f"- {label}: `{a}`, `{b}`\n" for label, a, b in args.pair) + "\n"
+    return text
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--names", nargs=2, required=True, metavar=("FIRST", "SECOND"), help="the two policies' names")
+    p.add_argument("--pair", nargs=3, action="append", required=True, metavar=("LABEL", "FIRST_JSON", "SECOND_JSON"),
+                   help="a label and two eval_info.json files on the same env seeds; repeat for more pairs")
+    p.add_argument("--title", required=True)
+    p.add_argument("--results", type=Path, default=RESULTS_DIR / "paired_episodes.md")
+    args = p.parse_args(argv)
+    started = now(), machine_info()
+    rows = [paired_row(label, Path(a), Path(b)) for label, a, b in args.pair]
+    append_result(args.results, format_section(args, rows, started))
+
+
+if __name__ == "__main__":
+    main()

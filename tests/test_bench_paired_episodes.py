@@ -1,0 +1,47 @@
+"""benchmarks/paired_episodes.py: two policies' episodes on the same env seeds, compared pair by pair."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import paired_episodes  # noqa: E402
+import success_table  # noqa: E402
+
+
+def test_paired_sign_test_is_the_exact_binomial_tail_of_the_discordant_episodes():
+    assert success_table.paired_sign_test(5, 0) == pytest.approx(2 / 2**5)
+    assert success_table.paired_sign_test(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 2**12)
+    assert success_table.paired_sign_test(2, 10) == success_table.paired_sign_test(10, 2)
+    assert success_table.paired_sign_test(3, 3) == 1.0  # the two-sided tail is capped at 1
+    assert success_table.paired_sign_test(0, 0) == 1.0  # no discordant episode: no evidence either way
+
+
+def eval_info(path: Path, successes: list[bool], phases: list[float]) -> Path:
+    path.write_text(json.dumps({"per_task": [{"metrics": {"successes": successes, "sum_rewards": phases}}],
+                                "overall": {"eval_s": 1.0}}))
+    return path
+
+
+def test_pairs_count_episodes_only_one_policy_solves_and_pool_over_pairs(tmp_path):
+    a0 = eval_info(tmp_path / "a0.json", [True, True, False, False], [5, 5, 3, 2])
+    b0 = eval_info(tmp_path / "b0.json", [True, False, True, False], [5, 4, 5, 2])
+    a1 = eval_info(tmp_path / "a1.json", [True, True, True, False], [5, 5, 5, 1])
+    b1 = eval_info(tmp_path / "b1.json", [False, False, False, False], [3, 3, 3, 1])
+    results = tmp_path / "paired.md"
+    paired_episodes.main(["--names", "recipe", "HD", "--pair", "seed 0", str(a0), str(b0),
+                          "--pair", "seed 1", str(a1), str(b1), "--title", "toy", "--results", str(results)])
+    text = results.read_text()
+    assert "| seed 0 | 2/4 | 2/4 | 1 | 1 | 1 | 1.000 | -0.25 |" in text
+    assert "| seed 1 | 3/4 | 0/4 | 0 | 3 | 0 | 0.250 | +1.50 |" in text
+    assert f"| **pooled** | 5/8 | 2/8 | 1 | 4 | 1 | {success_table.paired_sign_test(4, 1):.3f} | +0.62 |" in text
+
+
+def test_files_with_different_episode_counts_are_refused(tmp_path):
+    a = eval_info(tmp_path / "a.json", [True, False], [5, 2])
+    b = eval_info(tmp_path / "b.json", [True, False, False], [5, 2, 1])
+    with pytest.raises(SystemExit, match="same env seeds"):
+        paired_episodes.main(["--names", "x", "y", "--pair", "seed 0", str(a), str(b), "--title", "t",
+                              "--results", str(tmp_path / "r.md")])
