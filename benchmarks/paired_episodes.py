@@ -30,14 +30,14 @@ def paired_row(label: str, first: Path, second: Path) -> dict:
     if len(a) != len(b):
         raise SystemExit(f"{label}: {first} has {len(a)} episodes and {second} {len(b)}; paired files need the same "
                          "env seeds (the same lerobot-eval --seed, --eval.n_episodes and --eval.batch_size).")
-    return {"label": label, "episodes": len(a), "first": sum(a), "second": sum(b),
-            "both": sum(x and y for x, y in zip(a, b)), "first_only": sum(x and not y for x, y in zip(a, b)),
+    return {"label": label, "episodes": len(a), "both": sum(x and y for x, y in zip(a, b)),
+            "first_only": sum(x and not y for x, y in zip(a, b)),
             "second_only": sum(y and not x for x, y in zip(a, b)),
             "phase_difference": sum(x - y for x, y in zip(a_phases, b_phases))}
 
 
 def pooled(rows: list[dict]) -> dict:
-    keys = ("episodes", "first", "second", "both", "first_only", "second_only", "phase_difference")
+    keys = ("episodes", "both", "first_only", "second_only", "phase_difference")
     return {"label": "**pooled**", **{k: sum(r[k] for r in rows) for k in keys}}
 
 
@@ -47,9 +47,10 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[st
     text += (f"| pair | {first} solves | {second} solves | both | {first} only | {second} only | exact p (McNemar) "
              f"| phases, {first} - {second} |\n" + "| --- " * 8 + "|\n")
     for r in [*rows, pooled(rows)] if len(rows) > 1 else rows:
-        n = r["episodes"]
-        text += (f"| {r['label']} | {r['first']}/{n} | {r['second']}/{n} | {r['both']} | {r['first_only']} "
-                 f"| {r['second_only']} | {paired_sign_test(r['first_only'], r['second_only']):.3f} "
+        n, both = r["episodes"], r["both"]
+        first_only, second_only = r["first_only"], r["second_only"]
+        text += (f"| {r['label']} | {both + first_only}/{n} | {both + second_only}/{n} | {both} | {first_only} "
+                 f"| {second_only} | {paired_sign_test(first_only, second_only):.3f} "
                  f"| {r['phase_difference'] / n:+.2f} |\n")
     text += ("\nEpisodes solved by one policy only decide the test; phases: the mean over episodes of the paired "
              "difference in phases completed. Files:\n\n")
