@@ -6,7 +6,8 @@ counts (Fisher's test, `success_table.difference_interval`) keep.
 
 Appends one section to a results file: per pair of eval_info files the episodes each solves, those only one of them
 solves, McNemar's exact p (`success_table.paired_sign_test`) and the mean paired difference in phases completed;
-then all pairs pooled.
+then all pairs pooled, and a sign test over the pairs themselves (which of the two solves more episodes only it
+solves, per pair), which does not take one pair's episodes as independent of each other.
 
     python benchmarks/paired_episodes.py --names recipe HD \\
         --pair "seed 0" recipe_seed0.json hd_seed0.json --pair "seed 1" recipe_seed1.json hd_seed1.json \\
@@ -41,6 +42,12 @@ def pooled(rows: list[dict]) -> dict:
     return {"label": "**pooled**", **{k: sum(r[k] for r in rows) for k in keys}}
 
 
+def pairs_ahead(rows: list[dict]) -> tuple[int, int]:
+    """How many pairs the first policy leads in episodes only it solves, and how many the second leads (ties out)."""
+    ahead = sum(r["first_only"] > r["second_only"] for r in rows)
+    return ahead, sum(r["second_only"] > r["first_only"] for r in rows)
+
+
 def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[str, dict]) -> str:
     first, second = args.names
     text = header(f"Paired episodes: {args.title}", started[1], command_line(), started[0])
@@ -53,7 +60,14 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[st
                  f"| {second_only} | {paired_sign_test(first_only, second_only):.3f} "
                  f"| {r['phase_difference'] / n:+.2f} |\n")
     text += ("\nEpisodes solved by one policy only decide the test; phases: the mean over episodes of the paired "
-             "difference in phases completed. Files:\n\n")
+             "difference in phases completed.")
+    if len(rows) > 1:
+        # Episodes of one pair share a checkpoint pair, so the pooled test's independence is optimistic; this is not.
+        ahead, behind = pairs_ahead(rows)
+        text += (f" By pair: {first} solves more of the episodes only one solves in {ahead} of {len(rows)} pairs, "
+                 f"{second} in {behind}, ties in {len(rows) - ahead - behind} (exact sign test over the pairs, ties "
+                 f"out: p = {paired_sign_test(ahead, behind):.3f}).")
+    text += " Files:\n\n"
     text += "".join(f"- {label}: `{a}`, `{b}`\n" for label, a, b in args.pair) + "\n"
     return text
 

@@ -37,6 +37,9 @@ def test_pairs_count_episodes_only_one_policy_solves_and_pool_over_pairs(tmp_pat
     assert "| seed 0 | 2/4 | 2/4 | 1 | 1 | 1 | 1.000 | -0.25 |" in text
     assert "| seed 1 | 3/4 | 0/4 | 0 | 3 | 0 | 0.250 | +1.50 |" in text
     assert f"| **pooled** | 5/8 | 2/8 | 1 | 4 | 1 | {success_table.paired_sign_test(4, 1):.3f} | +0.62 |" in text
+    # seed 0 is a tie (1 against 1), seed 1 goes to the recipe: one pair against none
+    assert "recipe solves more of the episodes only one solves in 1 of 2 pairs, HD in 0, ties in 1" in text
+    assert "p = 1.000)" in text
 
 
 def test_files_with_different_episode_counts_are_refused(tmp_path):
@@ -45,3 +48,9 @@ def test_files_with_different_episode_counts_are_refused(tmp_path):
     with pytest.raises(SystemExit, match="same env seeds"):
         paired_episodes.main(["--names", "x", "y", "--pair", "seed 0", str(a), str(b), "--title", "t",
                               "--results", str(tmp_path / "r.md")])
+
+
+def test_pairs_ahead_counts_each_pair_once_whatever_its_margin():
+    rows = [{"first_only": 9, "second_only": 1}, {"first_only": 2, "second_only": 0},
+            {"first_only": 0, "second_only": 1}, {"first_only": 1, "second_only": 1}]
+    assert paired_episodes.pairs_ahead(rows) == (2, 1)
