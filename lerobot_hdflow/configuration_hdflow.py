@@ -180,6 +180,9 @@ class HDFlowConfig(PreTrainedConfig):
     # phase in the MPC loop with the expert's subgoals (benchmarks/results/idm_tracking.md, sessions 26-27). So it
     # is off.
     idm_lookahead_label: str = "first"
+    # Actions come from the EMA (planner_ema_decay) of the IDM that refit trains, as plans come from the planners'
+    # EMA; false: its live weights at the last step, which at a constant learning rate vary from step to step.
+    idm_ema: bool = False
     lambda_wm: float = 1.0
     lambda_idm: float = 0.1
     contrastive_weight: float = 0.1  # lambda_contrastive
@@ -352,6 +355,12 @@ class HDFlowConfig(PreTrainedConfig):
         if not 0 <= self.planner_ema_decay < 1:
             raise ValueError(f"`planner_ema_decay` must be in [0, 1) (0: plan with the live weights), got "
                              f"{self.planner_ema_decay}.")
+        if self.idm_ema and (self.idm_lookahead < 2 or self.planner_ema_decay == 0):
+            raise ValueError(
+                f"`idm_ema` averages the IDM that stage 2 refits with the planners' EMA: it needs idm_lookahead > 1 "
+                f"and planner_ema_decay > 0, got {self.idm_lookahead} and {self.planner_ema_decay} "
+                f"(e.g. --policy.idm_lookahead=20, or drop --policy.idm_ema)."
+            )
         if not 0 < self.manifold_variance <= 1:
             raise ValueError(f"`manifold_variance` must be in (0, 1], got {self.manifold_variance}.")
         if not 0 <= self.unimix < 1:

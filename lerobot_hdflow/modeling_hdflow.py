@@ -241,14 +241,21 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.training_step += 1
 
     def stage2_networks(self) -> dict[str, nn.Module]:
-        """The networks stage 2 trains, by name (the high level and the energy model where the variant has them)."""
+        """The networks stage 2 trains and inference reads from their EMA, by name (the high level and the energy
+        model where the variant has them; the refit IDM with idm_ema)."""
         networks = {"high_level": self.high_level, "low_level": self.low_level, "energy_model": self.energy_model}
+        if self.config.idm_ema:
+            networks["inverse_dynamics"] = self.world_model.inverse_dynamics
         return {name: net for name, net in networks.items() if net is not None}
 
     def planning_networks(self) -> dict[str, nn.Module]:
         """The stage-2 networks inference plans with: their EMA once stage 2 has updated it, else the live ones."""
         live = self.stage2_networks()
         return live if self.planner_ema is None else self.planner_ema.networks(live)
+
+    def acting_inverse_dynamics(self) -> nn.Module:
+        """The IDM actions come from: its EMA with idm_ema (once stage 2 has updated it), else the world model's."""
+        return self.planning_networks().get("inverse_dynamics", self.world_model.inverse_dynamics)
 
     @property
     def stage(self) -> int:
@@ -604,7 +611,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             new_segment = self._rows_to_replan_segment() & ~replan
             if bool(new_segment.any()):
                 self._replan_segments(torch.nonzero(new_segment).squeeze(1))
-            action = self.world_model.inverse_dynamics(*self._idm_inputs(self._segment_step))
+            action = self.acting_inverse_dynamics()(*self._idm_inputs(self._segment_step))
             self._steps_done += 1
             self._segment_step += 1
             self._prev_action = action
@@ -625,7 +632,7 @@ class HDFlowPolicy(PreTrainedPolicy):
             targets, offsets = zip(*[self._idm_target(previous[:, i], torch.full_like(self._steps_done, i))
                                      for i in range(self._segment.shape[1])], strict=True)
             offset = None if offsets[0] is None else torch.stack(offsets, dim=1)
-            actions = self.world_model.inverse_dynamics(previous, torch.stack(targets, dim=1), offset)
+            actions = self.acting_inverse_dynamics()(previous, torch.stack(targets, dim=1), offset)
             self._steps_done[:] = self._segment.shape[1]
             self._segment_step[:] = self._segment.shape[1]
             self._prev_action = actions[:, -1]
@@ -681,7 +688,8 @@ class HDFlowPolicy(PreTrainedPolicy):
                                "the latent and its number of steps (a multi-step IDM),")
                             + f" up to {c.idm_lookahead} steps ahead"
                             + (", labelled with the mean action over those steps"
-                               if c.idm_lookahead_label == "mean" else "")),
+                               if c.idm_lookahead_label == "mean" else "")
+                            + ("; actions come from its EMA" if c.idm_ema else "")),
             "segment_replanning": self._segment_replanning_description(),
             "idm_reads": ("the planned next latent" if c.idm_target_offset == 1 else
                           f"one step towards the planned latent {c.idm_target_offset} steps ahead"

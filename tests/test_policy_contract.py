@@ -129,6 +129,8 @@ def test_construction_with_paper_defaults(point_dataset):
         ({"idm_target": "ahead", "idm_lookahead": 3, "idm_target_offset": 4}, ">= idm_target_offset"),
         ({"idm_lookahead_label": "last", "idm_lookahead": 3}, "idm_lookahead_label"),
         ({"idm_lookahead_label": "mean"}, "needs idm_lookahead > 1"),
+        ({"idm_ema": True}, "idm_ema.*idm_lookahead > 1"),
+        ({"idm_ema": True, "idm_lookahead": 3, "planner_ema_decay": 0.0}, "planner_ema_decay > 0"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -422,6 +424,32 @@ def test_planning_uses_the_ema_of_the_stage_two_steps_only(trained):
         averaged, current = torch.cat([p.flatten() for p in net.parameters()]), torch.cat(
             [p.flatten() for p in live[name].parameters()])
         assert not torch.equal(averaged, current)  # lags the live weights (decays 0, 1/11, 2/12)
+
+
+@pytest.mark.parametrize("idm_ema", [False, True])
+def test_idm_ema_acts_with_the_average_of_the_refit_inverse_dynamics(point_dataset, idm_ema):
+    """With idm_ema the planners' EMA also averages the IDM that stage 2 refits, and actions come from that average:
+    disturbing the live IDM after training changes no action; without it, actions follow the live IDM."""
+    torch.manual_seed(0)
+    policy, pre, _, _ = make_tiny(point_dataset, idm_lookahead=3, idm_lookahead_batch_size=40, idm_ema=idm_ema)
+    train_steps(policy, pre, training_batches(point_dataset, policy.config), 6)
+    policy.eval()
+    live = policy.world_model.inverse_dynamics
+    assert (policy.acting_inverse_dynamics() is not live) == idm_ema
+    assert any(k.startswith("planner_ema.averaged.inverse_dynamics.") for k in policy.state_dict()) == idm_ema
+    obs = pre(observation(point_dataset, batch_size=2))
+    actions = []
+    for disturb in (False, True):
+        if disturb:
+            with torch.no_grad():
+                for p in live.parameters():
+                    p.add_(0.5)
+        policy.reset()
+        torch.manual_seed(3)
+        actions.append(policy.select_action(obs))
+    assert torch.equal(actions[0], actions[1]) == idm_ema
+    card = str(policy.generate_model_card("local/point", "hdflow", None, None))
+    assert ("actions come from its EMA" in card) == idm_ema
 
 
 def test_planner_ema_off_plans_with_the_live_weights(point_dataset):
