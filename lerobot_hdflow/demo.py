@@ -42,6 +42,9 @@ from sim_envs.record import RECORDING_INFO, EnvSettings, observation_version_mis
 #   time (segment_clock; a segment sampled j steps after its subgoal was chosen still spans H steps, so without it the
 #   hand chases the subgoal at a fraction of the demonstrations' pace): the same checkpoint solves 9 of 50 against 2
 #   of 50 without both on the seeds that chose them, 5 of 50 against 3 on 50 fresh seeds (inference_sweep.md).
+# - actions from the EMA of that refit IDM (idm_ema), as plans come from the planners' EMA: with training otherwise
+#   bit for bit the same, its last-step live weights decided much of which training seeds succeeded
+#   (one_leg_low_recording_check.md, session 36).
 # Everything else (the high level's sampler, guidance, projection) stays at the paper's values.
 CPU_POLICY_FLAGS = {
     "optimizer_lr": 1e-3,
@@ -53,6 +56,7 @@ CPU_POLICY_FLAGS = {
     "idm_hidden_dim": 256,
     "idm_lookahead": 20,
     "idm_target_offset": 10,
+    "idm_ema": True,
     "subgoal_interval": 20,
     "replan_interval": 10,
     "segment_replan_interval": 1,
