@@ -241,8 +241,8 @@ class HDFlowPolicy(PreTrainedPolicy):
         self.training_step += 1
 
     def stage2_networks(self) -> dict[str, nn.Module]:
-        """The networks stage 2 trains and inference reads from their EMA, by name (the high level and the energy
-        model where the variant has them; the refit IDM with idm_ema)."""
+        """The stage-2 networks the planners' EMA averages, by name (the high level and the energy model where the
+        variant has them; with idm_ema also the IDM that stage 2 refits)."""
         networks = {"high_level": self.high_level, "low_level": self.low_level, "energy_model": self.energy_model}
         if self.config.idm_ema:
             networks["inverse_dynamics"] = self.world_model.inverse_dynamics
