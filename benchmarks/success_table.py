@@ -47,8 +47,9 @@ table resumes; one made by another command is an error (pass another --out), nev
 writes the table of what has finished so far (the rest "not run") without recording, training or evaluating: for
 a grid that takes days, or one still running. ``--collected`` writes the cumulative table of every evaluation kept
 under ``--results-dir`` at the budget given (each training seed once, its halves pooled; reruns kept under another
-name are left out and listed) to ``<table>_collected.md``, its bars of success and of phases completed, and its own
-README block: the table over every session's runs, where each run's section shows only the runs it made.
+name, and runs whose kept training command sets the policy otherwise than the method does now, are left out and
+listed) to ``<table>_collected.md``, its bars of success and of phases completed, and its own README block: the table
+over every session's runs of the current recipe, where each run's section shows only the runs it made.
 
     python benchmarks/success_table.py main --collected --episodes 20
 """
@@ -352,8 +353,39 @@ class KeptEvaluation(NamedTuple):
     path: Path
 
 
-def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) -> tuple[KeptEvaluation | None, str]:
-    """A kept eval_info file's run when --collected counts it at this budget, else None and why not."""
+def kept_command(kept: Path) -> Path:
+    """The lerobot-train command of a kept eval_info file's run, kept beside it."""
+    return kept.with_suffix(".command")
+
+
+def policy_settings(flags: list[str]) -> dict[str, str]:
+    """--policy.NAME=VALUE flags as NAME: VALUE, spelled alike where they mean alike (True and true, 1e-3 and
+    0.001); lerobot-train's device and Hub flags are not part of a method."""
+    settings = {}
+    for flag in flags:
+        name, _, value = flag.removeprefix("--policy.").partition("=")
+        if flag.startswith("--policy.") and name not in ("device", "push_to_hub"):
+            try:
+                value = repr(float(value))
+            except ValueError:
+                value = value.lower() if value.lower() in ("true", "false") else value
+            settings[name] = value
+    return settings
+
+
+def recipe_difference(kept: Path, method: Method, args: argparse.Namespace) -> str:
+    """How the training command kept beside `kept` sets the policy otherwise than `method` does now ("" if not)."""
+    lines = [line for line in kept_command(kept).read_text().splitlines() if line and not line.startswith("#")]
+    then = policy_settings(shlex.split(lines[0]))
+    current = policy_settings(method.policy_flags(args.steps, args.world_model_fraction, []))
+    return "; ".join(f"{name}: {then.get(name, 'unset')} then, {current.get(name, 'unset')} now"
+                     for name in sorted(then.keys() | current.keys()) if then.get(name) != current.get(name))
+
+
+def kept_evaluation(path: Path, args: argparse.Namespace, methods: dict[str, Method]
+                    ) -> tuple[KeptEvaluation | None, str]:
+    """A kept eval_info file's run when --collected counts it at this budget and the method's current flags (its
+    kept training command sets the policy as the harness would now), else None and why not."""
     match = KEPT_NAME.fullmatch(path.name)
     if match is None:
         return None, "not named as a run's evaluation: a rerun or a variant kept beside one"
@@ -365,6 +397,10 @@ def kept_evaluation(path: Path, args: argparse.Namespace, methods: list[str]) ->
         return None, "another budget: steps, batch or episode limit"
     if start < args.eval_seed or start + count > args.eval_seed + args.episodes:
         return None, f"env seeds outside {args.eval_seed}-{args.eval_seed + args.episodes - 1}"
+    if not kept_command(path).is_file():
+        return None, f"no training command kept beside it (`{kept_command(path).name}`): its settings are unknown"
+    if difference := recipe_difference(path, methods[match["method"]], args):
+        return None, f"trained with other policy settings than the method's current ones ({difference})"
     return KeptEvaluation(match["method"], int(match["seed"]), start, count, path), ""
 
 
@@ -374,13 +410,13 @@ def collect_rows(args: argparse.Namespace, methods: list[Method], cells: list[tu
     --results-dir/<table>/<task>_<level>/ by every run so far (a seed's evaluations of disjoint env-seed ranges
     pooled: two halves of its episodes are one evaluation). Also each row's files and each other file with why it
     was left out (an evaluation overlapping one already counted: the earlier env seeds and longer run count)."""
-    order = [m.name for m in methods]
+    order, by_name = [m.name for m in methods], {m.name: m for m in methods}
     rows, pooled, left_out = [], [], []
     for task, level in cells:
         folder = args.results_dir / args.table / f"{task}_{level}"
         kept: dict[tuple[str, int], list[KeptEvaluation]] = {}
         for path in sorted(folder.glob("*.json")):
-            run, why = kept_evaluation(path, args, order)
+            run, why = kept_evaluation(path, args, by_name)
             if run is None:
                 left_out.append(f"`{path.relative_to(args.results_dir)}`: {why}")
             else:
@@ -571,7 +607,9 @@ def write_collected(args: argparse.Namespace, methods: list[Method], cells: list
              f"count); nothing is trained or evaluated here\n"
              f"- the runs come from several sessions, each on its own recording made with the harness's recorder "
              f"settings: each run's section in `{out.name}/{args.table}.md` names its recording, commands, machine, "
-             f"code and date\n\n")
+             f"code and date\n"
+             f"- counted only where the training command kept beside the file (`.command`) sets the policy as the "
+             f"method's current flags do (the CPU recipe's for HDFlow and its variants): a table of one recipe\n\n")
     text += format_tables(rows, methods, cells, by_seed=True) + format_target(rows, methods, cells)
     text += "".join(f"![{p.stem}]({p.name})\n" for p in plots) + "\n"
     files = ("Evaluations counted:\n\n" + "".join(f"- {line}\n" for line in pooled)
@@ -696,6 +734,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raw = out / args.table / f"{row['task']}_{row['level']}" / f"{info.parent.parent.name}_{info.parent.name}.json"
         raw.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(info, raw)
+        kept_command(raw).write_text(row["train_command"] + "\n")  # what --collected checks the recipe by
     rows = pool_seeds(run_rows)  # the figures show cells (seeds pooled); the section lists every run
     latency_ms = timing_load = None
 

@@ -224,6 +224,8 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
         raw_name = f"{row['method']}_steps4_bs4_seed0_eval_ep2_seed30000_len20.json"
         raw = json.loads((results / "main" / "one_leg_low" / raw_name).read_text())
         assert raw == json.loads(Path(row["eval_info"]).read_text()) and raw["overall"]["n_episodes"] == 2
+        kept_command = (results / "main" / "one_leg_low" / raw_name).with_suffix(".command").read_text()
+        assert kept_command == row["train_command"] + "\n"  # what --collected checks the recipe by
         assert shlex.split(row["train_command"])[0] == "lerobot-train" and "--steps=4" in row["train_command"]
         assert "--seed=30000" in row["eval_command"] and "--eval.n_episodes=2" in row["eval_command"]
     table = (results / "main.md").read_text()
@@ -267,11 +269,22 @@ def test_main_and_planner_tables_at_a_tiny_budget(tmp_path, monkeypatch):
     assert f"](success_table/{latency_plot})" in readme
 
 
-def keep_evaluation(folder: Path, name: str, successes: list[bool], phases: list[float]) -> None:
+def recipe_command(method: str, **spelled: str) -> str:
+    """The training command the harness gives `method` now at 5000 steps, with flags re-spelled as `spelled` says."""
+    flags = success_table.METHODS[method].policy_flags(5000, 0.6, [])
+    flags = [spelled.get(f.removeprefix("--policy.").split("=")[0], f) for f in flags]
+    return shlex.join(["lerobot-train", *flags, "--policy.device=cpu", "--steps=5000"])
+
+
+def keep_evaluation(folder: Path, name: str, successes: list[bool], phases: list[float], command: str | None = ""
+                    ) -> None:
+    """A kept eval_info file and the training command beside it (by default the method's current one; None: none)."""
     folder.mkdir(parents=True, exist_ok=True)
     info = {"per_task": [{"metrics": {"successes": successes, "sum_rewards": phases}}],
             "overall": {"eval_s": 10.0 * len(successes)}}
     (folder / name).write_text(json.dumps(info))
+    if command is not None:
+        (folder / name).with_suffix(".command").write_text((command or recipe_command(name.split("_steps")[0])) + "\n")
 
 
 def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_left_out(tmp_path):
@@ -281,7 +294,13 @@ def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_lef
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep10_seed30000.json", [True] + [False] * 9, [2.0] * 10)
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep10_seed30010.json", [False] * 10, [1.0] * 10)
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep5_seed30000.json", [True] * 5, [7.0] * 5)
-    keep_evaluation(cell, "hdflow_steps5000_bs32_seed1_eval_ep20_seed30000.json", [True] * 2 + [False] * 18, [3.0] * 20)
+    # Seed 1's command spells the recipe's settings otherwise (true for True, 1e-3 for 0.001): the same recipe.
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed1_eval_ep20_seed30000.json", [True] * 2 + [False] * 18, [3.0] * 20,
+                    recipe_command("hdflow", idm_ema="--policy.idm_ema=true", optimizer_lr="--policy.optimizer_lr=1e-3"))
+    # Seed 2 acted with the IDM's live weights (an earlier recipe); act seed 3 kept no command.
+    keep_evaluation(cell, "hdflow_steps5000_bs32_seed2_eval_ep20_seed30000.json", [True] * 20, [7.0] * 20,
+                    recipe_command("hdflow", idm_ema="--policy.idm_ema=False"))
+    keep_evaluation(cell, "act_steps5000_bs32_seed3_eval_ep20_seed30000.json", [True] * 20, [7.0] * 20, None)
     keep_evaluation(cell, "act_steps5000_bs32_seed0_eval_ep20_seed30000.json", [False] * 20, [0.0] * 20)
     keep_evaluation(cell, "act_steps5000_bs32_seed1_eval_ep20_seed30000_session9.json", [True] * 20, [7.0] * 20)
     keep_evaluation(cell, "act_steps2000_bs32_seed1_eval_ep20_seed30000.json", [True] * 20, [7.0] * 20)
@@ -300,7 +319,12 @@ def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_lef
         "act_steps5000_bs32_seed1_eval_ep20_seed30000_session9.json":
             "not named as a run's evaluation: a rerun or a variant kept beside one",
         "act_steps2000_bs32_seed1_eval_ep20_seed30000.json": "another budget: steps, batch or episode limit",
-        "act_steps5000_bs32_seed2_eval_ep20_seed30010.json": "env seeds outside 30000-30019"}
+        "act_steps5000_bs32_seed2_eval_ep20_seed30010.json": "env seeds outside 30000-30019",
+        "hdflow_steps5000_bs32_seed2_eval_ep20_seed30000.json":
+            "trained with other policy settings than the method's current ones (idm_ema: false then, true now)",
+        "act_steps5000_bs32_seed3_eval_ep20_seed30000.json":
+            "no training command kept beside it (`act_steps5000_bs32_seed3_eval_ep20_seed30000.command`): its "
+            "settings are unknown"}
     readme = results.parent / "README.md"
     readme.write_text("# Results\n\n<!-- success_table:main -->\nlatest run\n<!-- /success_table:main -->\n")
     success_table.main(["main", "--collected", "--episodes", "20", "--methods", "hdflow,act", "--cells", "lamp:med",

@@ -1,0 +1,2 @@
+# kept in session 37 from main.md (its 4 section(s) that trained lamp_low/bc_mlp_steps5000_bs32_seed0, one setting)
+lerobot-train --policy.type=bc_mlp --dataset.repo_id=local/lamp_low_bench --dataset.root=/tmp/s23/data/lamp_low_s200_f50_p0.3 --output_dir=/tmp/s23/bench/runs/lamp_low/bc_mlp_steps5000_bs32_seed0/train --steps=5000 --batch_size=32 --policy.device=cpu --policy.push_to_hub=false --save_freq=5000 --log_freq=100 --num_workers=0 --seed=0

@@ -1,0 +1,2 @@
+# kept in session 37 from main.md (its 1 section(s) that trained lamp_med/diffusion_steps5000_bs32_seed0, one setting)
+lerobot-train --policy.type=diffusion '--policy.down_dims=[64,128,256]' --policy.noise_scheduler_type=DDIM --policy.num_inference_steps=10 --dataset.repo_id=local/lamp_med_bench --dataset.root=/tmp/s23/data/lamp_med_s200_f50_p0.3 --output_dir=/tmp/s23/bench/runs/lamp_med/diffusion_steps5000_bs32_seed0/train --steps=5000 --batch_size=32 --policy.device=cpu --policy.push_to_hub=false --save_freq=5000 --log_freq=100 --num_workers=0 --seed=0

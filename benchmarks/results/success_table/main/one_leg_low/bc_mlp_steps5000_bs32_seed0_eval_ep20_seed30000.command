@@ -1,0 +1,2 @@
+# kept in session 37 from the run folder /tmp/s32/bench/runs/one_leg_low/bc_mlp_steps5000_bs32_seed0
+lerobot-train --policy.type=bc_mlp --dataset.repo_id=local/one_leg_low_bench --dataset.root=/tmp/s31/data/one_leg_low_s200_f50_p0.3 --output_dir=/tmp/s32/bench/runs/one_leg_low/bc_mlp_steps5000_bs32_seed0/train --steps=5000 --batch_size=32 --policy.device=cpu --policy.push_to_hub=false --save_freq=5000 --log_freq=100 --num_workers=0 --seed=0

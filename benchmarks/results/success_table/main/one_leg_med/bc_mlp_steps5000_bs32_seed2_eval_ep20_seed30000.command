@@ -1,0 +1,2 @@
+# kept in session 37 from main.md (its 1 section(s) that trained one_leg_med/bc_mlp_steps5000_bs32_seed2, one setting)
+lerobot-train --policy.type=bc_mlp --dataset.repo_id=local/one_leg_med_bench --dataset.root=/tmp/s20/data/one_leg_med_s200_f50_p0.3 --output_dir=/tmp/s20/bench/runs/one_leg_med/bc_mlp_steps5000_bs32_seed2/train --steps=5000 --batch_size=32 --policy.device=cpu --policy.push_to_hub=false --save_freq=5000 --log_freq=100 --num_workers=0 --seed=2
