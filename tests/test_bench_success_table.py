@@ -296,7 +296,8 @@ def test_collected_table_pools_every_kept_run_at_the_budget_and_says_what_it_lef
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed0_eval_ep5_seed30000.json", [True] * 5, [7.0] * 5)
     # Seed 1's command spells the recipe's settings otherwise (true for True, 1e-3 for 0.001): the same recipe.
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed1_eval_ep20_seed30000.json", [True] * 2 + [False] * 18, [3.0] * 20,
-                    recipe_command("hdflow", idm_ema="--policy.idm_ema=true", optimizer_lr="--policy.optimizer_lr=1e-3"))
+                    recipe_command("hdflow", idm_ema="--policy.idm_ema=true",
+                                   optimizer_lr="--policy.optimizer_lr=1e-3"))
     # Seed 2 acted with the IDM's live weights (an earlier recipe); act seed 3 kept no command.
     keep_evaluation(cell, "hdflow_steps5000_bs32_seed2_eval_ep20_seed30000.json", [True] * 20, [7.0] * 20,
                     recipe_command("hdflow", idm_ema="--policy.idm_ema=False"))
