@@ -363,8 +363,10 @@ def policy_settings(flags: list[str]) -> dict[str, str]:
     0.001); lerobot-train's device and Hub flags are not part of a method."""
     settings = {}
     for flag in flags:
+        if not flag.startswith("--policy."):
+            continue
         name, _, value = flag.removeprefix("--policy.").partition("=")
-        if flag.startswith("--policy.") and name not in ("device", "push_to_hub"):
+        if name not in ("device", "push_to_hub"):
             try:
                 value = repr(float(value))
             except ValueError:
@@ -373,25 +375,26 @@ def policy_settings(flags: list[str]) -> dict[str, str]:
     return settings
 
 
-def recipe_difference(kept: Path, method: Method, args: argparse.Namespace) -> str:
-    """How the training command kept beside `kept` sets the policy otherwise than `method` does now ("" if not)."""
+def recipe_difference(kept: Path, current: dict[str, str]) -> str:
+    """How the training command kept beside `kept` sets the policy otherwise than `current` (a method's
+    policy_settings now) does ("" if not)."""
     lines = [line for line in kept_command(kept).read_text().splitlines() if line and not line.startswith("#")]
     then = policy_settings(shlex.split(lines[0]))
-    current = policy_settings(method.policy_flags(args.steps, args.world_model_fraction, []))
     return "; ".join(f"{name}: {then.get(name, 'unset')} then, {current.get(name, 'unset')} now"
                      for name in sorted(then.keys() | current.keys()) if then.get(name) != current.get(name))
 
 
-def kept_evaluation(path: Path, args: argparse.Namespace, methods: dict[str, Method]
+def kept_evaluation(path: Path, args: argparse.Namespace, recipes: dict[str, dict[str, str]]
                     ) -> tuple[KeptEvaluation | None, str]:
     """A kept eval_info file's run when --collected counts it at this budget and the method's current flags (its
-    kept training command sets the policy as the harness would now), else None and why not."""
+    kept training command sets the policy as `recipes`, each method's policy_settings now, say), else None and why
+    not."""
     match = KEPT_NAME.fullmatch(path.name)
     if match is None:
         return None, "not named as a run's evaluation: a rerun or a variant kept beside one"
     start, count = int(match["eval_seed"]), int(match["episodes"])
     length = int(match["length"]) if match["length"] else None
-    if match["method"] not in methods:
+    if match["method"] not in recipes:
         return None, "not one of the table's methods"
     if (int(match["steps"]), int(match["batch"]), length) != (args.steps, args.batch_size, args.episode_length):
         return None, "another budget: steps, batch or episode limit"
@@ -399,7 +402,7 @@ def kept_evaluation(path: Path, args: argparse.Namespace, methods: dict[str, Met
         return None, f"env seeds outside {args.eval_seed}-{args.eval_seed + args.episodes - 1}"
     if not kept_command(path).is_file():
         return None, f"no training command kept beside it (`{kept_command(path).name}`): its settings are unknown"
-    if difference := recipe_difference(path, methods[match["method"]], args):
+    if difference := recipe_difference(path, recipes[match["method"]]):
         return None, f"trained with other policy settings than the method's current ones ({difference})"
     return KeptEvaluation(match["method"], int(match["seed"]), start, count, path), ""
 
@@ -410,13 +413,14 @@ def collect_rows(args: argparse.Namespace, methods: list[Method], cells: list[tu
     --results-dir/<table>/<task>_<level>/ by every run so far (a seed's evaluations of disjoint env-seed ranges
     pooled: two halves of its episodes are one evaluation). Also each row's files and each other file with why it
     was left out (an evaluation overlapping one already counted: the earlier env seeds and longer run count)."""
-    order, by_name = [m.name for m in methods], {m.name: m for m in methods}
+    order = [m.name for m in methods]
+    recipes = {m.name: policy_settings(m.policy_flags(args.steps, args.world_model_fraction, [])) for m in methods}
     rows, pooled, left_out = [], [], []
     for task, level in cells:
         folder = args.results_dir / args.table / f"{task}_{level}"
         kept: dict[tuple[str, int], list[KeptEvaluation]] = {}
         for path in sorted(folder.glob("*.json")):
-            run, why = kept_evaluation(path, args, by_name)
+            run, why = kept_evaluation(path, args, recipes)
             if run is None:
                 left_out.append(f"`{path.relative_to(args.results_dir)}`: {why}")
             else:
