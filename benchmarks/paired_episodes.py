@@ -7,7 +7,9 @@ counts (Fisher's test, `success_table.difference_interval`) keep.
 Appends one section to a results file: per pair of eval_info files the episodes each solves, those only one of them
 solves, McNemar's exact p (`success_table.paired_sign_test`) and the mean paired difference in phases completed;
 then all pairs pooled, and a sign test over the pairs themselves (which of the two solves more episodes only it
-solves, per pair), which does not take one pair's episodes as independent of each other.
+solves, per pair), which does not take one pair's episodes as independent of each other. From three pairs on it also
+ranks the pairs by each policy's solves (Spearman's rho, exact permutation p): a rho near 1 says that what the two
+checkpoints of a pair share sets much of both counts, whatever separates the policies.
 
     python benchmarks/paired_episodes.py --names recipe HD \\
         --pair "seed 0" recipe_seed0.json hd_seed0.json --pair "seed 1" recipe_seed1.json hd_seed1.json \\
@@ -17,6 +19,8 @@ solves, per pair), which does not take one pair's episodes as independent of eac
 from __future__ import annotations
 
 import argparse
+import itertools
+import math
 import sys
 from pathlib import Path
 
@@ -48,6 +52,50 @@ def pairs_ahead(rows: list[dict]) -> tuple[int, int]:
     return ahead, sum(r["second_only"] > r["first_only"] for r in rows)
 
 
+MAX_EXACT_PAIRS = 10  # 10! = 3.6 million orderings, seconds; beyond, no exact permutation p
+
+
+def average_ranks(values: list[float]) -> list[float]:
+    """Ranks from 1, ties sharing the mean of the ranks they span."""
+    order = sorted(range(len(values)), key=values.__getitem__)
+    ranks = [0.0] * len(values)
+    start = 0
+    while start < len(order):
+        end = start
+        while end + 1 < len(order) and values[order[end + 1]] == values[order[start]]:
+            end += 1
+        for i in order[start:end + 1]:
+            ranks[i] = (start + end) / 2 + 1
+        start = end + 1
+    return ranks
+
+
+def spearman(xs: list[float], ys: list[float]) -> float | None:
+    """Spearman's rho: Pearson's correlation of the average ranks; None where either side has a single value."""
+    rx, ry = average_ranks(xs), average_ranks(ys)
+    mx, my = sum(rx) / len(rx), sum(ry) / len(ry)
+    sx = math.sqrt(sum((r - mx) ** 2 for r in rx))
+    sy = math.sqrt(sum((r - my) ** 2 for r in ry))
+    if sx == 0 or sy == 0:
+        return None
+    return sum((a - mx) * (b - my) for a, b in zip(rx, ry)) / (sx * sy)
+
+
+def spearman_permutation_p(xs: list[float], ys: list[float]) -> float | None:
+    """Two-sided exact p of Spearman's rho: the share of all orderings of ys whose |rho| reaches the observed one.
+    Under a permutation the ranks' means and spreads stay put, so rho moves with the sum of rank products alone."""
+    if len(xs) > MAX_EXACT_PAIRS or spearman(xs, ys) is None:
+        return None
+    rx, ry = average_ranks(xs), average_ranks(ys)
+    centre = sum(rx) * sum(ry) / len(rx)
+    observed = abs(sum(a * b for a, b in zip(rx, ry)) - centre)
+    hits = total = 0
+    for perm in itertools.permutations(ry):
+        total += 1
+        hits += abs(sum(a * b for a, b in zip(rx, perm)) - centre) >= observed - 1e-9
+    return hits / total
+
+
 def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[str, dict]) -> str:
     first, second = args.names
     text = header(f"Paired episodes: {args.title}", started[1], command_line(), started[0])
@@ -67,9 +115,24 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[st
         text += (f" By pair: {first} solves more of the episodes only one solves in {ahead} of {len(rows)} pairs, "
                  f"{second} in {behind}, ties in {len(rows) - ahead - behind} (exact sign test over the pairs, ties "
                  f"out: p = {paired_sign_test(ahead, behind):.3f}).")
+    if len(rows) > 2:
+        text += " " + rank_sentence(rows, first, second)
     text += " Files:\n\n"
     text += "".join(f"- {label}: `{a}`, `{b}`\n" for label, a, b in args.pair) + "\n"
     return text
+
+
+def rank_sentence(rows: list[dict], first: str, second: str) -> str:
+    solves_first = [r["both"] + r["first_only"] for r in rows]
+    solves_second = [r["both"] + r["second_only"] for r in rows]
+    rho = spearman(solves_first, solves_second)
+    if rho is None:
+        return "Across pairs: one of the two solves the same number in every pair, so the pairs cannot be ranked."
+    p = spearman_permutation_p(solves_first, solves_second)
+    p_text = (f"exact permutation p = {p:.3f}, two-sided" if p is not None
+              else f"no exact p beyond {MAX_EXACT_PAIRS} pairs")
+    return (f"Across pairs, the rank correlation of {first}'s and {second}'s solves per pair is Spearman's rho = "
+            f"{rho:+.2f} ({p_text}; near +1: what a pair's checkpoints share sets much of both counts).")
 
 
 def main(argv: list[str] | None = None) -> None:

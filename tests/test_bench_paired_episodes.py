@@ -54,3 +54,29 @@ def test_pairs_ahead_counts_each_pair_once_whatever_its_margin():
     rows = [{"first_only": 9, "second_only": 1}, {"first_only": 2, "second_only": 0},
             {"first_only": 0, "second_only": 1}, {"first_only": 1, "second_only": 1}]
     assert paired_episodes.pairs_ahead(rows) == (2, 1)
+
+
+def test_average_ranks_share_ties():
+    assert paired_episodes.average_ranks([10, 2, 7, 2]) == [4.0, 1.5, 3.0, 1.5]
+
+
+def test_spearman_matches_its_closed_form_without_ties_and_its_permutation_p_counts_orderings():
+    xs, ys = [10, 2, 7, 8, 3, 4], [15, 0, 14, 13, 5, 2]  # rank differences 0, 0, -1, 1, -1, 1
+    assert paired_episodes.spearman(xs, ys) == pytest.approx(1 - 6 * 4 / (6 * 35))
+    assert paired_episodes.spearman([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+    # Four pairs in the same order: only that ordering and its reversal reach |rho| = 1, 2 of 24.
+    assert paired_episodes.spearman_permutation_p([1, 2, 3, 4], [5, 6, 7, 9]) == pytest.approx(2 / 24)
+    assert paired_episodes.spearman([1, 2, 3], [4, 4, 4]) is None
+    assert paired_episodes.spearman_permutation_p(list(range(11)), list(range(11))) is None  # beyond the exact limit
+
+
+def test_three_pairs_or_more_are_ranked_by_their_solves(tmp_path):
+    pairs = []
+    for seed, (a, b) in enumerate([(1, 0), (2, 3), (4, 4)]):
+        first = eval_info(tmp_path / f"a{seed}.json", [i < a for i in range(4)], [5 if i < a else 1 for i in range(4)])
+        second = eval_info(tmp_path / f"b{seed}.json", [i < b for i in range(4)], [5 if i < b else 1 for i in range(4)])
+        pairs += ["--pair", f"seed {seed}", str(first), str(second)]
+    results = tmp_path / "paired.md"
+    paired_episodes.main(["--names", "x", "y", *pairs, "--title", "t", "--results", str(results)])
+    # solves 1, 2, 4 against 0, 3, 4: the same order, rho = 1; 2 of the 6 orderings reach it
+    assert "solves per pair is Spearman's rho = +1.00 (exact permutation p = 0.333, two-sided;" in results.read_text()
