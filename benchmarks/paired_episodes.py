@@ -57,17 +57,10 @@ MAX_EXACT_PAIRS = 10  # 10! = 3.6 million orderings, seconds; beyond, no exact p
 
 def average_ranks(values: list[float]) -> list[float]:
     """Ranks from 1, ties sharing the mean of the ranks they span."""
-    order = sorted(range(len(values)), key=values.__getitem__)
-    ranks = [0.0] * len(values)
-    start = 0
-    while start < len(order):
-        end = start
-        while end + 1 < len(order) and values[order[end + 1]] == values[order[start]]:
-            end += 1
-        for i in order[start:end + 1]:
-            ranks[i] = (start + end) / 2 + 1
-        start = end + 1
-    return ranks
+    spans: dict[float, list[int]] = {}
+    for rank, value in enumerate(sorted(values), start=1):
+        spans.setdefault(value, []).append(rank)
+    return [sum(spans[v]) / len(spans[v]) for v in values]
 
 
 def spearman(xs: list[float], ys: list[float]) -> float | None:
@@ -84,7 +77,7 @@ def spearman(xs: list[float], ys: list[float]) -> float | None:
 def spearman_permutation_p(xs: list[float], ys: list[float]) -> float | None:
     """Two-sided exact p of Spearman's rho: the share of all orderings of ys whose |rho| reaches the observed one.
     Under a permutation the ranks' means and spreads stay put, so rho moves with the sum of rank products alone."""
-    if len(xs) > MAX_EXACT_PAIRS or spearman(xs, ys) is None:
+    if len(xs) > MAX_EXACT_PAIRS or len(set(xs)) == 1 or len(set(ys)) == 1:  # rho undefined where one side is constant
         return None
     rx, ry = average_ranks(xs), average_ranks(ys)
     centre = sum(rx) * sum(ry) / len(rx)
