@@ -89,6 +89,11 @@ def spearman_permutation_p(xs: list[float], ys: list[float]) -> float | None:
     return hits / total
 
 
+def format_p(p: float) -> str:
+    """A p-value to three decimals, or to two significant figures below 0.001 (so that it never reads 0.000)."""
+    return f"{p:.3f}" if p >= 0.001 else f"{p:.2g}"
+
+
 def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[str, dict]) -> str:
     first, second = args.names
     text = header(f"Paired episodes: {args.title}", started[1], command_line(), started[0])
@@ -98,7 +103,7 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[st
         n, both = r["episodes"], r["both"]
         first_only, second_only = r["first_only"], r["second_only"]
         text += (f"| {r['label']} | {both + first_only}/{n} | {both + second_only}/{n} | {both} | {first_only} "
-                 f"| {second_only} | {paired_sign_test(first_only, second_only):.3f} "
+                 f"| {second_only} | {format_p(paired_sign_test(first_only, second_only))} "
                  f"| {r['phase_difference'] / n:+.2f} |\n")
     text += ("\nEpisodes solved by one policy only decide the test; phases: the mean over episodes of the paired "
              "difference in phases completed.")
@@ -107,7 +112,7 @@ def format_section(args: argparse.Namespace, rows: list[dict], started: tuple[st
         ahead, behind = pairs_ahead(rows)
         text += (f" By pair: {first} solves more of the episodes only one solves in {ahead} of {len(rows)} pairs, "
                  f"{second} in {behind}, ties in {len(rows) - ahead - behind} (exact sign test over the pairs, ties "
-                 f"out: p = {paired_sign_test(ahead, behind):.3f}).")
+                 f"out: p = {format_p(paired_sign_test(ahead, behind))}).")
     if len(rows) > 2:
         text += " " + rank_sentence(rows, first, second)
     text += " Files:\n\n"
@@ -122,7 +127,7 @@ def rank_sentence(rows: list[dict], first: str, second: str) -> str:
     if rho is None:
         return "Across pairs: one of the two solves the same number in every pair, so the pairs cannot be ranked."
     p = spearman_permutation_p(solves_first, solves_second)
-    p_text = (f"exact permutation p = {p:.3f}, two-sided" if p is not None
+    p_text = (f"exact permutation p = {format_p(p)}, two-sided" if p is not None
               else f"no exact p beyond {MAX_EXACT_PAIRS} pairs")
     return (f"Across pairs, the rank correlation of {first}'s and {second}'s solves per pair is Spearman's rho = "
             f"{rho:+.2f} ({p_text}; near +1: what a pair's checkpoints share sets much of both counts).")

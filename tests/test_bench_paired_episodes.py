@@ -80,3 +80,9 @@ def test_three_pairs_or_more_are_ranked_by_their_solves(tmp_path):
     paired_episodes.main(["--names", "x", "y", *pairs, "--title", "t", "--results", str(results)])
     # solves 1, 2, 4 against 0, 3, 4: the same order, rho = 1; 2 of the 6 orderings reach it
     assert "solves per pair is Spearman's rho = +1.00 (exact permutation p = 0.333, two-sided;" in results.read_text()
+
+
+def test_small_p_values_keep_their_digits():
+    assert paired_episodes.format_p(0.0513) == "0.051"
+    assert paired_episodes.format_p(0.00031) == "0.00031"  # not "0.000"
+    assert paired_episodes.format_p(2 ** -20) == "9.5e-07"
